@@ -1,0 +1,617 @@
+//! The one run configuration, as TOML, with the paper's Table 2 as defaults.
+//!
+//! Resolution order (later wins): defaults -> task preset ([`crate::tasks::apply_preset`])
+//! -> `--config FILE` -> each `--set section.key=value`. [`Config::resolve`] does all
+//! four and validates the result, so every error names the offending key.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{CommonError, Result};
+
+/// Every setting of a run. Sections: `train`, `td3`, `encoder`, `explore`, `system`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// What to train and for how long.
+    pub train: TrainConfig,
+    /// The model-free RL part (TD3 on the latent).
+    pub td3: Td3Config,
+    /// The representation: encoder, FSQ, dynamics, the consistency loss, ablations.
+    pub encoder: EncoderConfig,
+    /// Exploration noise schedule.
+    pub explore: ExploreConfig,
+    /// Devices, threads, output locations, logging cadence.
+    pub system: SystemConfig,
+}
+
+/// `[train]`: the run itself (paper Table 2, "Training").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// dm_control task as `domain-task` (`iqrl tasks` lists them).
+    pub task: String,
+    /// Run seed; every environment and network seed derives from it.
+    pub seed: u64,
+    /// Total environment steps (agent steps x action repeat) to train for.
+    pub env_steps: u64,
+    /// Each agent action is repeated this many environment steps, rewards summed.
+    pub action_repeat: u32,
+    /// Episodes of uniform-random actions before learning starts.
+    pub random_episodes: u32,
+    /// Evaluate every this many training episodes.
+    pub eval_every_episodes: u32,
+    /// Deterministic episodes per evaluation.
+    pub eval_episodes: u32,
+    /// Updates per agent step (update-to-data ratio).
+    pub utd: f64,
+    /// Write a checkpoint every this many training episodes (0: only at the end).
+    pub checkpoint_every_episodes: u32,
+}
+
+/// `[td3]`: TD3 with n-step returns (paper Eq. 6 and 7, Table 2 "TD3").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    /// Transitions (windows) per update.
+    pub batch_size: usize,
+    /// Replay capacity in transitions.
+    pub buffer_size: usize,
+    /// Discount factor gamma.
+    pub gamma: f64,
+    /// Polyak rate of the target actor and critics.
+    pub tau: f64,
+    /// Adam learning rate of actor and critics.
+    pub lr: f64,
+    /// Update the actor (and targets) once every this many critic updates.
+    pub actor_update_freq: u32,
+    /// Std of the target policy smoothing noise, as a fraction of the action scale.
+    pub policy_noise: f64,
+    /// Clip of the target policy smoothing noise, as a fraction of the action scale.
+    pub noise_clip: f64,
+    /// Hidden layer sizes of actor and critics.
+    pub mlp_dims: Vec<i64>,
+    /// Number of critics in the ensemble; targets take the min over two of them.
+    pub num_critics: usize,
+    /// n of the n-step TD target (1 or 3 in the paper).
+    pub n_step: usize,
+}
+
+/// How the consistency loss of Eq. (5) is signed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LossSign {
+    /// Minimise sum_h gamma^h cos(pred, target), exactly as Eq. (5) is printed.
+    AsPrinted,
+    /// Minimise -sum_h gamma^h cos(pred, target): maximise agreement.
+    NegativeCosine,
+}
+
+/// Where the representation targets of Eq. (5) come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetEncoder {
+    /// Momentum (EMA) encoder, the paper's choice.
+    Ema,
+    /// The online encoder under stop-gradient (ablation, paper Fig. 8).
+    StopGrad,
+}
+
+/// `[encoder]`: representation learning (paper Eq. 1, 2, 5; Table 2 "Encoder").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    /// false: no representation learning at all, plain TD3 on observations (baseline).
+    pub enabled: bool,
+    /// Hidden layer sizes of the encoder MLP.
+    pub mlp_dims: Vec<i64>,
+    /// Hidden layer sizes of the latent dynamics MLP.
+    pub dynamics_mlp_dims: Vec<i64>,
+    /// Latent dimension d; the encoder emits d x c numbers, c = len(fsq_levels).
+    pub latent_dim: i64,
+    /// FSQ levels per channel; the implicit codebook has prod(levels) entries.
+    pub fsq_levels: Vec<i64>,
+    /// false: no quantisation (ablation, paper Fig. 3): z = e(o) unbounded.
+    pub quantize: bool,
+    /// AdamW learning rate of encoder and dynamics.
+    pub lr: f64,
+    /// AdamW weight decay of encoder and dynamics.
+    pub weight_decay: f64,
+    /// EMA rate of the momentum encoder.
+    pub tau: f64,
+    /// Per-step weight gamma_rep of the consistency loss.
+    pub gamma_rep: f64,
+    /// Latent rollout horizon H of the consistency loss.
+    pub horizon: usize,
+    /// Gradient-norm clip over encoder and dynamics parameters.
+    pub grad_clip: f64,
+    /// Sign convention of Eq. (5); see README "Loss sign" for why the default is what it is.
+    pub loss_sign: LossSign,
+    /// Target of the consistency loss: momentum encoder or stop-gradient (ablation).
+    pub target: TargetEncoder,
+    /// Add a reward-prediction head to the representation loss (ablation, paper Fig. 7).
+    pub reward_head: bool,
+    /// Add an SPR-style projection head before the loss (ablation, paper Fig. 9).
+    pub projection_head: bool,
+}
+
+/// `[explore]`: Gaussian exploration noise std = schedule x action scale.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExploreConfig {
+    /// Schedule value at the first training episode.
+    pub std_start: f64,
+    /// Schedule value after `decay_episodes` training episodes (and ever after).
+    pub std_end: f64,
+    /// Training episodes of the linear decay: easy 50, medium 150, hard 500.
+    pub decay_episodes: u32,
+}
+
+/// `[system]`: where and how the run executes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SystemConfig {
+    /// "auto" (CUDA if present), "cpu", "cuda" or "cuda:N".
+    pub device: String,
+    /// Parent folder of run directories.
+    pub runs_dir: String,
+    /// Host-side threads for libtorch (0: libtorch's default).
+    pub torch_threads: i32,
+    /// Log training statistics every this many updates.
+    pub log_every_updates: u64,
+    /// Environments stepped together by one actor.
+    pub envs_per_actor: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            train: TrainConfig::default(),
+            td3: Td3Config::default(),
+            encoder: EncoderConfig::default(),
+            explore: ExploreConfig::default(),
+            system: SystemConfig::default(),
+        }
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            task: "walker-walk".into(),
+            seed: 1,
+            env_steps: 1_000_000,
+            action_repeat: 2,
+            random_episodes: 10,
+            eval_every_episodes: 10,
+            eval_episodes: 10,
+            utd: 1.0,
+            checkpoint_every_episodes: 50,
+        }
+    }
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Self {
+            batch_size: 256,
+            buffer_size: 1_000_000,
+            gamma: 0.99,
+            tau: 0.005,
+            lr: 3e-4,
+            actor_update_freq: 2,
+            policy_noise: 0.2,
+            noise_clip: 0.3,
+            mlp_dims: vec![512, 512],
+            num_critics: 2,
+            n_step: 1,
+        }
+    }
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            mlp_dims: vec![256],
+            dynamics_mlp_dims: vec![512, 512],
+            latent_dim: 512,
+            fsq_levels: vec![8, 8],
+            quantize: true,
+            lr: 1e-4,
+            weight_decay: 0.0,
+            tau: 0.005,
+            gamma_rep: 0.9,
+            horizon: 5,
+            grad_clip: 20.0,
+            loss_sign: LossSign::NegativeCosine,
+            target: TargetEncoder::Ema,
+            reward_head: false,
+            projection_head: false,
+        }
+    }
+}
+
+impl Default for ExploreConfig {
+    fn default() -> Self {
+        Self { std_start: 1.0, std_end: 0.1, decay_episodes: 50 }
+    }
+}
+
+impl Default for SystemConfig {
+    fn default() -> Self {
+        Self {
+            device: "auto".into(),
+            runs_dir: "runs".into(),
+            torch_threads: 0,
+            log_every_updates: 1000,
+            envs_per_actor: 1,
+        }
+    }
+}
+
+/// One `--set section.key=value` override, parsed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    /// Dotted path, e.g. `td3.batch_size`.
+    pub key: String,
+    /// The value as TOML (bare words that are not TOML are taken as strings).
+    pub value: toml::Value,
+}
+
+impl std::str::FromStr for Override {
+    type Err = CommonError;
+    fn from_str(s: &str) -> Result<Self> {
+        let (key, raw) = s.split_once('=').ok_or_else(|| {
+            CommonError::Config(format!("`--set {s}`: expected section.key=value"))
+        })?;
+        let key = key.trim().to_string();
+        let raw = raw.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+        Ok(Self { key, value })
+    }
+}
+
+impl Config {
+    /// Builds the config of a run: defaults, the task's preset, an optional TOML file
+    /// (sparse: only the keys it names), then the overrides; and validates it.
+    pub fn resolve(
+        task: Option<&str>,
+        file: Option<&std::path::Path>,
+        overrides: &[Override],
+    ) -> Result<Self> {
+        let mut cfg = Config::default();
+        // The task can come from the command line, the file, or an override; the
+        // preset must be applied before the file and overrides so they win over it.
+        let file_table = match file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| {
+                    CommonError::Config(format!("cannot read config file {}: {e}", path.display()))
+                })?;
+                Some(text.parse::<toml::Table>().map_err(|e| {
+                    CommonError::Config(format!("config file {}: {e}", path.display()))
+                })?)
+            }
+            None => None,
+        };
+        let task_name = overrides
+            .iter()
+            .rev()
+            .find(|o| o.key == "train.task")
+            .and_then(|o| o.value.as_str().map(str::to_string))
+            .or_else(|| task.map(str::to_string))
+            .or_else(|| {
+                file_table
+                    .as_ref()
+                    .and_then(|t| t.get("train")?.get("task")?.as_str().map(str::to_string))
+            })
+            .unwrap_or_else(|| cfg.train.task.clone());
+        cfg.train.task = task_name.clone();
+        crate::tasks::apply_preset(&mut cfg, &task_name)?;
+
+        let mut value = toml::Value::try_from(&cfg)
+            .map_err(|e| CommonError::Config(format!("internal: cannot serialise config: {e}")))?;
+        if let Some(t) = file_table {
+            merge(&mut value, toml::Value::Table(t), "")?;
+        }
+        for o in overrides {
+            set_path(&mut value, &o.key, o.value.clone())?;
+        }
+        let cfg = Self::from_value(value)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Parses a full or sparse TOML document (missing keys take defaults, not presets).
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        let value: toml::Value = text
+            .parse::<toml::Table>()
+            .map(toml::Value::Table)
+            .map_err(|e| CommonError::Config(format!("{e}")))?;
+        let cfg = Self::from_value(value)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The config as TOML, as written to `RUN_DIR/config.toml`.
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string(self).expect("config always serialises")
+    }
+
+    fn from_value(value: toml::Value) -> Result<Self> {
+        let text = toml::to_string(&value)
+            .map_err(|e| CommonError::Config(format!("internal: cannot serialise config: {e}")))?;
+        let de =
+            toml::Deserializer::parse(&text).map_err(|e| CommonError::Config(format!("{e}")))?;
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let msg = inner.message().to_string();
+            CommonError::Config(format!("`{path}`: {msg}"))
+        })
+    }
+
+    /// Channels per latent dimension (number of FSQ levels).
+    pub fn fsq_channels(&self) -> i64 {
+        self.encoder.fsq_levels.len() as i64
+    }
+
+    /// Checks values that parse but cannot work; every message names its key.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key: &str, why: String| Err(CommonError::Config(format!("`{key}`: {why}")));
+        let t = &self.train;
+        let q = &self.td3;
+        let e = &self.encoder;
+        let x = &self.explore;
+        if t.action_repeat == 0 {
+            return bad("train.action_repeat", "must be at least 1".into());
+        }
+        if t.eval_every_episodes == 0 {
+            return bad("train.eval_every_episodes", "must be at least 1".into());
+        }
+        if !(t.utd > 0.0 && t.utd.is_finite()) {
+            return bad("train.utd", format!("must be a positive number, got {}", t.utd));
+        }
+        if q.batch_size == 0 {
+            return bad("td3.batch_size", "must be at least 1 (the paper uses 256)".into());
+        }
+        if q.buffer_size < q.batch_size {
+            return bad(
+                "td3.buffer_size",
+                format!("must be at least td3.batch_size ({})", q.batch_size),
+            );
+        }
+        if !(0.0..1.0).contains(&q.gamma) {
+            return bad("td3.gamma", format!("must be in [0, 1), got {}", q.gamma));
+        }
+        for (key, v) in [("td3.tau", q.tau), ("encoder.tau", e.tau)] {
+            if !(v > 0.0 && v <= 1.0) {
+                return bad(key, format!("must be in (0, 1], got {v}"));
+            }
+        }
+        for (key, v) in [("td3.lr", q.lr), ("encoder.lr", e.lr)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(key, format!("must be a positive number, got {v}"));
+            }
+        }
+        if q.actor_update_freq == 0 {
+            return bad("td3.actor_update_freq", "must be at least 1".into());
+        }
+        if q.num_critics < 2 {
+            return bad("td3.num_critics", format!("must be at least 2, got {}", q.num_critics));
+        }
+        if q.n_step == 0 {
+            return bad("td3.n_step", "must be at least 1 (the paper uses 1 or 3)".into());
+        }
+        for (key, dims) in [
+            ("td3.mlp_dims", &q.mlp_dims),
+            ("encoder.mlp_dims", &e.mlp_dims),
+            ("encoder.dynamics_mlp_dims", &e.dynamics_mlp_dims),
+        ] {
+            if let Some(d) = dims.iter().find(|&&d| d < 1) {
+                return bad(key, format!("layer sizes must be at least 1, got {d}"));
+            }
+        }
+        if e.fsq_levels.is_empty() {
+            return bad("encoder.fsq_levels", "needs at least one level, e.g. [8, 8]".into());
+        }
+        if let Some(l) = e.fsq_levels.iter().find(|&&l| l < 2) {
+            return bad(
+                "encoder.fsq_levels",
+                format!(
+                    "every level must be at least 2, got {l} (Table 1: [5,3], [8,8], [8,6,5], ...)"
+                ),
+            );
+        }
+        if e.latent_dim < 1 {
+            return bad("encoder.latent_dim", format!("must be at least 1, got {}", e.latent_dim));
+        }
+        if e.horizon == 0 {
+            return bad("encoder.horizon", "must be at least 1 (the paper uses 5)".into());
+        }
+        if !(0.0..=1.0).contains(&e.gamma_rep) {
+            return bad("encoder.gamma_rep", format!("must be in [0, 1], got {}", e.gamma_rep));
+        }
+        if !(e.grad_clip > 0.0) {
+            return bad("encoder.grad_clip", format!("must be positive, got {}", e.grad_clip));
+        }
+        if x.std_start < 0.0 || x.std_end < 0.0 {
+            return bad("explore.std_start", "noise std must not be negative".into());
+        }
+        if self.system.envs_per_actor == 0 {
+            return bad("system.envs_per_actor", "must be at least 1".into());
+        }
+        let d = self.system.device.as_str();
+        if !(d == "auto"
+            || d == "cpu"
+            || d == "cuda"
+            || d.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok()))
+        {
+            return bad("system.device", format!("must be auto, cpu, cuda or cuda:N, got {d:?}"));
+        }
+        crate::tasks::find(&t.task)?;
+        Ok(())
+    }
+}
+
+/// Merges `src` into `dst`, key by key; `path` names the table for error messages.
+fn merge(dst: &mut toml::Value, src: toml::Value, path: &str) -> Result<()> {
+    match (dst, src) {
+        (toml::Value::Table(d), toml::Value::Table(s)) => {
+            for (k, v) in s {
+                let sub = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                match d.get_mut(&k) {
+                    Some(slot) if slot.is_table() => merge(slot, v, &sub)?,
+                    Some(slot) => *slot = v,
+                    None => return Err(unknown_key(&sub, d.keys())),
+                }
+            }
+            Ok(())
+        }
+        (d, s) => {
+            *d = s;
+            Ok(())
+        }
+    }
+}
+
+/// Sets one dotted key; the key must exist (so typos are errors, not silent no-ops).
+fn set_path(root: &mut toml::Value, key: &str, value: toml::Value) -> Result<()> {
+    let mut node = root;
+    let parts: Vec<&str> = key.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let so_far = parts[..=i].join(".");
+        let table = node.as_table_mut().ok_or_else(|| {
+            CommonError::Config(format!(
+                "`{key}`: `{}` is a value, not a section",
+                parts[..i].join(".")
+            ))
+        })?;
+        if !table.contains_key(*part) {
+            return Err(unknown_key(&so_far, table.keys()));
+        }
+        let slot = table.get_mut(*part).expect("checked above");
+        if i + 1 == parts.len() {
+            if slot.is_table() {
+                return Err(CommonError::Config(format!(
+                    "`{key}` is a section; set one of its keys, e.g. `{key}.{}`",
+                    slot.as_table().and_then(|t| t.keys().next().cloned()).unwrap_or_default()
+                )));
+            }
+            // TOML reads `1` as an integer; float fields accept it as a float.
+            *slot = match (&*slot, value) {
+                (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+                (_, v) => v,
+            };
+            return Ok(());
+        }
+        node = slot;
+    }
+    Ok(())
+}
+
+fn unknown_key<'a>(key: &str, known: impl Iterator<Item = &'a String>) -> CommonError {
+    let known: Vec<&str> = known.map(String::as_str).collect();
+    CommonError::Config(format!("unknown key `{key}`; allowed here: {}", known.join(", ")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set(s: &str) -> Override {
+        s.parse().unwrap()
+    }
+
+    #[test]
+    fn defaults_are_table_2() {
+        let c = Config::resolve(Some("walker-walk"), None, &[]).unwrap();
+        assert_eq!(c.td3.batch_size, 256);
+        assert_eq!(c.td3.buffer_size, 1_000_000);
+        assert_eq!(c.encoder.latent_dim, 512);
+        assert_eq!(c.encoder.fsq_levels, vec![8, 8]);
+        assert_eq!(c.encoder.horizon, 5);
+        assert_eq!(c.explore.decay_episodes, 50);
+        assert_eq!(c.train.action_repeat, 2);
+    }
+
+    #[test]
+    fn dog_preset_has_latent_1024_and_n_step_3() {
+        let c = Config::resolve(Some("dog-run"), None, &[]).unwrap();
+        assert_eq!(c.encoder.latent_dim, 1024);
+        assert_eq!(c.td3.n_step, 3);
+        assert_eq!(c.explore.decay_episodes, 500);
+    }
+
+    #[test]
+    fn acrobot_preset_has_slow_encoder_tau() {
+        let c = Config::resolve(Some("acrobot-swingup"), None, &[]).unwrap();
+        assert_eq!(c.encoder.tau, 0.0005);
+        assert_eq!(c.td3.n_step, 3);
+        assert_eq!(c.explore.decay_episodes, 150);
+    }
+
+    #[test]
+    fn overrides_win_over_presets() {
+        let c = Config::resolve(
+            Some("dog-run"),
+            None,
+            &[set("encoder.latent_dim=256"), set("td3.lr=1")],
+        )
+        .unwrap();
+        assert_eq!(c.encoder.latent_dim, 256);
+        assert_eq!(c.td3.lr, 1.0);
+    }
+
+    #[test]
+    fn batch_zero_names_the_key() {
+        let e = Config::resolve(None, None, &[set("td3.batch_size=0")]).unwrap_err().to_string();
+        assert!(e.contains("td3.batch_size"), "{e}");
+    }
+
+    #[test]
+    fn unknown_key_lists_allowed_keys() {
+        let e = Config::resolve(None, None, &[set("td3.batchsize=3")]).unwrap_err().to_string();
+        assert!(e.contains("td3.batchsize") && e.contains("batch_size"), "{e}");
+        let e = Config::resolve(None, None, &[set("nope.x=3")]).unwrap_err().to_string();
+        assert!(e.contains("nope") && e.contains("encoder"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_names_the_key() {
+        let e =
+            Config::resolve(None, None, &[set("td3.batch_size=\"big\"")]).unwrap_err().to_string();
+        assert!(e.contains("td3.batch_size"), "{e}");
+    }
+
+    #[test]
+    fn fsq_level_below_two_is_refused() {
+        let e = Config::resolve(None, None, &[set("encoder.fsq_levels=[8, 1]")])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("encoder.fsq_levels"), "{e}");
+    }
+
+    #[test]
+    fn unknown_task_is_refused() {
+        let e = Config::resolve(Some("walker-wlak"), None, &[]).unwrap_err().to_string();
+        assert!(e.contains("walker-walk"), "{e}");
+    }
+
+    #[test]
+    fn file_then_overrides_round_trip() {
+        let dir = std::env::temp_dir().join(format!("iqrl-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("c.toml");
+        std::fs::write(&f, "[td3]\nbatch_size = 64\n[train]\ntask = \"cheetah-run\"\n").unwrap();
+        let c = Config::resolve(None, Some(&f), &[set("train.seed=7")]).unwrap();
+        assert_eq!((c.td3.batch_size, c.train.seed, c.train.task.as_str()), (64, 7, "cheetah-run"));
+        let back = Config::from_toml_str(&c.to_toml_string()).unwrap();
+        assert_eq!(back, c);
+        std::fs::write(&f, "[td3]\nbatch = 64\n").unwrap();
+        let e = Config::resolve(None, Some(&f), &[]).unwrap_err().to_string();
+        assert!(e.contains("td3.batch"), "{e}");
+    }
+}

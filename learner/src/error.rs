@@ -1,0 +1,26 @@
+//! Errors of the learner crate.
+
+/// What can go wrong in `iqrl-learner`.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// Shared-crate errors (config, weights, tasks).
+    #[error(transparent)]
+    Common(#[from] iqrl_common::CommonError),
+    /// Environment errors from the actor crate.
+    #[error(transparent)]
+    Actor(#[from] iqrl_actor::ActorError),
+    /// A tensor operation failed inside libtorch.
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// Result with [`LearnerError`].
+pub type Result<T, E = LearnerError> = std::result::Result<T, E>;

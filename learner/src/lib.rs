@@ -1,0 +1,26 @@
+//! The iQRL learner: losses, optimisers, replay, the update step, the synchronous
+//! trainer and the learner service.
+//!
+//! - [`agent`]: the iQRL agent (encoder, dynamics, TD3) and its update step, Eq. (5)-(7).
+//! - [`replay`]: the replay buffer (each observation stored once, window sampling).
+//! - [`diagnostics`]: rank of the latent, active codebook, Q statistics.
+//! - [`schedule`]: the exploration noise schedule.
+//! - [`checkpoint`]: atomic checkpoints of everything a run needs to resume.
+//! - [`train`]: the synchronous trainer (paper Algorithm 1 in one process).
+//! - [`metrics`]: CSV and TensorBoard writers of a run directory.
+//! - [`service`]: the gRPC learner service (ingest, weights, evaluation reports).
+//! - [`rate_limit`]: keeps updates per inserted agent step at the configured UTD.
+//! - [`error`]: [`LearnerError`].
+
+pub mod agent;
+pub mod checkpoint;
+pub mod diagnostics;
+pub mod error;
+pub mod metrics;
+pub mod rate_limit;
+pub mod replay;
+pub mod schedule;
+pub mod service;
+pub mod train;
+
+pub use error::{LearnerError, Result};

@@ -1,0 +1,27 @@
+//! `iqrl bench ...`: speed measurements (figures go to BENCHMARKS.md, never asserted).
+
+mod env;
+mod ingest;
+mod learner;
+
+use clap::Subcommand;
+
+/// The benchmarks.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Agent steps/s through the actor layer, next to plain Python dm_control.
+    Env(env::BenchEnvArgs),
+    /// Updates/s of the learner at the paper configuration (CPU and CUDA).
+    Learner(learner::BenchLearnerArgs),
+    /// Transitions/s the learner stores from M synthetic actors, and weight latency.
+    Ingest(ingest::BenchIngestArgs),
+}
+
+/// Runs one benchmark.
+pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Env(a) => env::run(a),
+        BenchCommand::Learner(a) => learner::run(a),
+        BenchCommand::Ingest(a) => ingest::run(a),
+    }
+}

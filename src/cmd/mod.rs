@@ -1,0 +1,81 @@
+//! Subcommands of `iqrl`, one module each.
+
+mod actor;
+mod bench;
+mod config;
+mod eval;
+mod export;
+mod learner;
+mod local;
+mod plot;
+mod tasks;
+mod train;
+
+use clap::{Args, Subcommand};
+use iqrl_common::config::{Config, Override};
+
+/// What `iqrl` can do.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Print the fully resolved configuration of a run as TOML.
+    Config(config::ConfigArgs),
+    /// List every dm_control task with its observation and action sizes and tier.
+    Tasks(tasks::TasksArgs),
+    /// Train in one process: collect an episode, update, evaluate (paper Algorithm 1).
+    Train(train::TrainArgs),
+    /// Run the gRPC learner service that actors stream transitions to.
+    Learner(learner::LearnerArgs),
+    /// Run one actor process against a learner (train or eval role).
+    Actor(actor::ActorArgs),
+    /// Start a learner, N actors and an evaluator as child processes on loopback.
+    Local(local::LocalArgs),
+    /// Evaluate a run's checkpoint; optionally save a rendered episode as a video.
+    Eval(eval::EvalArgs),
+    /// Plot eval return, latent rank and active codebook of run directories.
+    Plot(plot::PlotArgs),
+    /// Export the encoder and policy of a run as one safetensors file.
+    Export(export::ExportArgs),
+    /// Speed measurements.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Runs one subcommand.
+pub fn run(cmd: Command) -> anyhow::Result<()> {
+    match cmd {
+        Command::Config(a) => config::run(a),
+        Command::Tasks(a) => tasks::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Learner(a) => learner::run(a),
+        Command::Actor(a) => actor::run(a),
+        Command::Local(a) => local::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Plot(a) => plot::run(a),
+        Command::Export(a) => export::run(a),
+        Command::Bench(c) => bench::run(c),
+    }
+}
+
+/// The flags every command that builds a run configuration takes.
+#[derive(Debug, Clone, Args)]
+pub struct ConfigFlags {
+    /// Task as `domain-task` (see `iqrl tasks`); its preset is applied before the file
+    /// and the overrides.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// A TOML file with any subset of the config's keys.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<std::path::PathBuf>,
+    /// Override one key, e.g. `--set td3.batch_size=128` (repeatable; last wins).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub set: Vec<Override>,
+}
+
+impl ConfigFlags {
+    /// Resolves defaults, preset, file and overrides (plus `extra`, applied last).
+    pub fn resolve(&self, extra: &[Override]) -> anyhow::Result<Config> {
+        let mut all = self.set.clone();
+        all.extend_from_slice(extra);
+        Ok(Config::resolve(self.task.as_deref(), self.config.as_deref(), &all)?)
+    }
+}
