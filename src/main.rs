@@ -2,6 +2,7 @@
 //! its flags there and calls into the library crates.
 
 mod cmd;
+mod plot;
 
 use clap::Parser;
 

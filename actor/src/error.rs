@@ -9,6 +9,29 @@ pub enum ActorError {
     /// A tensor operation failed inside libtorch.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+    /// The embedded Python or dm_control cannot be started; the message names the fix.
+    #[error("python environment: {0}")]
+    PythonSetup(String),
+    /// A Python exception while working on a task (message and traceback tail).
+    #[error("dm_control task `{task}`: {message}")]
+    Python {
+        /// The task being loaded, stepped or rendered.
+        task: String,
+        /// The Python exception.
+        message: String,
+    },
+    /// An action batch of the wrong length, out of the spec bounds, or NaN.
+    #[error("invalid action: {0}")]
+    InvalidAction(String),
+    /// The environment API was used wrongly (step before reset, bad size, ...).
+    #[error("environment: {0}")]
+    EnvUsage(String),
+    /// dm_control was asked for in a build without the `python` feature.
+    #[error("this binary was built without the `python` feature, so it has no dm_control")]
+    NoPython,
+    /// The learner cannot be reached or refused this actor; the message says which.
+    #[error("learner link: {0}")]
+    Net(String),
 }
 
 /// Result with [`ActorError`].

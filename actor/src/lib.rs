@@ -5,7 +5,7 @@
 //!   the batch of K environments one actor steps together.
 //! - [`client`]: the gRPC client of the learner service (register, stream, weights).
 //! - [`worker`]: the actor process loop (train and eval roles).
-//! - [`error`]: [`ActorError`].
+//! - [`error`][]: [`ActorError`].
 
 pub mod client;
 pub mod env;

@@ -1,1 +1,278 @@
-//! (being written)
+//! The actor process loop, train and eval roles, over a [`Link`] to the learner.
+//!
+//! **Train**: step K environments in lockstep; before learning has started (the random
+//! episodes, counted across all actors by the learner) act uniformly at random, after
+//! that with the newest weights plus Gaussian noise of the learner's schedule std; cut
+//! the steps into chunks of at most `chunk_steps` agent steps per env (an episode end
+//! always closes a chunk) and hand them to the link, which blocks when the learner
+//! holds this actor back.
+//!
+//! **Eval**: every `train.eval_every_episodes` training episodes (as the learner
+//! counts them) take the newest weights, run `train.eval_episodes` deterministic
+//! episodes on K environments and report the returns, tagged with the weights version
+//! and the env step it was made at; once the run is done, evaluate the final weights
+//! once more and stop.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use iqrl_common::proto::{EnvSegment, EvalReport, RegisterReply, TransitionChunk};
+use iqrl_common::Config;
+use serde::Serialize;
+
+use crate::client::Link;
+use crate::error::Result;
+
+/// What an actor did, printed as one JSON line on exit (tests read it).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Summary {
+    /// Id the learner gave.
+    pub actor_id: u64,
+    /// `train` or `eval`.
+    pub role: String,
+    /// Chunks the learner acknowledged.
+    pub acked_chunks: u64,
+    /// Transitions (agent steps x envs) in acknowledged chunks.
+    pub acked_transitions: u64,
+    /// Episodes finished (train: per env; eval: evaluation rounds).
+    pub episodes: u64,
+    /// Oldest and newest non-zero weights version acted with (0: none).
+    pub first_version: u64,
+    /// Newest weights version acted with.
+    pub last_version: u64,
+    /// Distinct weights versions loaded.
+    pub versions_loaded: u64,
+    /// Ingest sessions re-opened after the first.
+    pub reconnects: u64,
+}
+
+/// Settings of the loop.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// Agent steps per env in one chunk.
+    pub chunk_steps: usize,
+    /// Stop after this many env steps of this actor (0: until the learner is done).
+    pub max_env_steps: u64,
+}
+
+/// A policy that can load weights and act; the train and eval loops use it.
+struct Policy {
+    vs: tch::nn::VarStore,
+    net: iqrl_common::nets::ActingPolicy,
+    version: u64,
+    version_env_step: u64,
+    is_final: bool,
+    loaded: u64,
+}
+
+impl Policy {
+    fn new(cfg: &Config, spec: &crate::env::EnvSpec) -> Self {
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let net = iqrl_common::nets::ActingPolicy::new(
+            &vs.root(),
+            cfg,
+            spec.obs_dim,
+            spec.action_dim,
+            &spec.action_low,
+            &spec.action_high,
+        );
+        Self { vs, net, version: 0, version_env_step: 0, is_final: false, loaded: 0 }
+    }
+
+    /// Loads the newest weights if there are newer ones; returns the version in use.
+    fn refresh(&mut self, link: &Link) -> Result<u64> {
+        if let Some(w) = link.weights_newer_than(self.version) {
+            iqrl_common::weights::decode_into(&mut self.vs, &w.bytes)?;
+            self.version = w.version;
+            self.version_env_step = w.version_env_step;
+            self.is_final = w.is_final;
+            self.loaded += 1;
+            tracing::debug!(version = w.version, "weights loaded");
+        }
+        Ok(self.version)
+    }
+
+    fn act(&self, obs: &[f32], k: usize, noise_std: f64) -> Result<Vec<f32>> {
+        let t = tch::Tensor::from_slice(obs).reshape([k as i64, -1]);
+        let a = self.net.act(&t, noise_std).to_kind(tch::Kind::Float).reshape([-1]);
+        Ok(Vec::<f32>::try_from(&a)?)
+    }
+}
+
+fn empty_segments(k: usize) -> Vec<EnvSegment> {
+    (0..k).map(|i| EnvSegment { env_index: i as u32, ..Default::default() }).collect()
+}
+
+#[cfg(feature = "python")]
+fn uniform(spec: &crate::env::EnvSpec, k: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
+    (0..k)
+        .flat_map(|_| {
+            spec.action_low
+                .iter()
+                .zip(&spec.action_high)
+                .map(|(&lo, &hi)| rng.random_range(lo..=hi))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// The train role until the learner is done, `stop` is set, or `max_env_steps`.
+#[cfg(feature = "python")]
+pub fn train(
+    link: &Link,
+    reply: &RegisterReply,
+    cfg: &Config,
+    opts: &WorkerOptions,
+    stop: &Arc<AtomicBool>,
+) -> Result<Summary> {
+    use rand::SeedableRng;
+    let mut env =
+        crate::env::VecEnv::with_seeds(&cfg.train.task, &reply.env_seeds, cfg.train.action_repeat)?;
+    let spec = env.spec().clone();
+    let k = env.num_envs();
+    let od = spec.obs_dim;
+    let mut policy = Policy::new(cfg, &spec);
+    // Random actions get their own stream, derived like the env seeds.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(crate::env::env_seed(
+        reply.run_seed,
+        reply.actor_id,
+        u32::MAX as u64,
+    ));
+    let mut sum = Summary { actor_id: reply.actor_id, role: "train".into(), ..Default::default() };
+    let mut obs = env.reset()?;
+    let mut segs = empty_segments(k);
+    for (i, s) in segs.iter_mut().enumerate() {
+        s.reset_obs = obs[i * od..(i + 1) * od].to_vec();
+    }
+    let (mut in_chunk, mut chunk_version, mut env_steps) = (0usize, 0u64, 0u64);
+    loop {
+        let c = link.counters();
+        if c.done || stop.load(Ordering::SeqCst) {
+            break;
+        }
+        if opts.max_env_steps > 0 && env_steps >= opts.max_env_steps {
+            break;
+        }
+        let version = policy.refresh(link)?;
+        let actions = if c.learning_started && version > 0 {
+            chunk_version = chunk_version.max(version);
+            if sum.first_version == 0 {
+                sum.first_version = version;
+            }
+            sum.last_version = version;
+            policy.act(&obs, k, c.noise_std)?
+        } else {
+            uniform(&spec, k, &mut rng)
+        };
+        let b = env.step(&actions)?;
+        let ad = spec.action_dim;
+        for (i, s) in segs.iter_mut().enumerate() {
+            s.actions.extend_from_slice(&actions[i * ad..(i + 1) * ad]);
+            s.rewards.push(b.reward[i]);
+            s.next_obs.extend_from_slice(&b.obs[i * od..(i + 1) * od]);
+            s.terminated.push(b.terminated[i]);
+            s.truncated.push(b.truncated[i]);
+        }
+        in_chunk += 1;
+        env_steps += (k as u64) * spec.action_repeat as u64;
+        let ended = (0..k).any(|i| b.done(i));
+        if ended || in_chunk >= opts.chunk_steps {
+            let segments = std::mem::replace(&mut segs, empty_segments(k));
+            link.push(TransitionChunk { segments, weights_version: chunk_version, ..Default::default() })?;
+            in_chunk = 0;
+            chunk_version = 0;
+        }
+        if ended {
+            // All K episodes run the same 1000 env steps, so they end together; an env
+            // that had not ended is cut here (the learner keeps its steps, see service).
+            sum.episodes += k as u64;
+            obs = env.reset()?;
+            for (i, s) in segs.iter_mut().enumerate() {
+                s.reset_obs = obs[i * od..(i + 1) * od].to_vec();
+            }
+        } else {
+            obs = b.obs;
+        }
+    }
+    link.flush(Duration::from_secs(5))?;
+    let (chunks, transitions) = link.acked();
+    sum.acked_chunks = chunks;
+    sum.acked_transitions = transitions;
+    sum.versions_loaded = policy.loaded;
+    sum.reconnects = link.reconnects();
+    Ok(sum)
+}
+
+/// The eval role until the learner is done (after a final evaluation) or `stop`.
+#[cfg(feature = "python")]
+pub fn eval(
+    link: &Link,
+    reply: &RegisterReply,
+    cfg: &Config,
+    stop: &Arc<AtomicBool>,
+) -> Result<Summary> {
+    let mut env =
+        crate::env::VecEnv::with_seeds(&cfg.train.task, &reply.env_seeds, cfg.train.action_repeat)?;
+    let spec = env.spec().clone();
+    let k = env.num_envs();
+    let mut policy = Policy::new(cfg, &spec);
+    let every = cfg.train.eval_every_episodes.max(1) as u64;
+    let want = cfg.train.eval_episodes.max(1) as usize;
+    let mut sum = Summary { actor_id: reply.actor_id, role: "eval".into(), ..Default::default() };
+    let mut next_at = 0u64;
+    let mut last_version = 0u64;
+    while !stop.load(Ordering::SeqCst) {
+        link.check()?;
+        let c = link.counters();
+        policy.refresh(link)?;
+        // Once the budget is spent only the final weights are worth evaluating.
+        let due = if c.done { policy.is_final } else { c.episodes >= next_at };
+        if !due || policy.version == 0 || policy.version == last_version {
+            if policy.is_final && policy.version == last_version {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+            continue;
+        }
+        let mut returns = Vec::with_capacity(want);
+        while returns.len() < want && !stop.load(Ordering::SeqCst) {
+            let mut obs = env.reset()?;
+            let mut ret = vec![0f64; k];
+            let mut live = vec![true; k];
+            while live.iter().any(|&l| l) {
+                let a = policy.act(&obs, k, 0.0)?;
+                let b = env.step(&a)?;
+                for i in 0..k {
+                    if live[i] {
+                        ret[i] += b.reward[i] as f64;
+                        live[i] = !b.done(i);
+                    }
+                }
+                obs = b.obs;
+            }
+            returns.extend(ret.into_iter().take(want - returns.len()));
+        }
+        if returns.len() < want {
+            break;
+        }
+        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+        tracing::info!(version = policy.version, env_step = policy.version_env_step, return_mean = mean, "evaluated");
+        link.report_eval(EvalReport {
+            actor_id: reply.actor_id,
+            weights_version: policy.version,
+            version_env_step: policy.version_env_step,
+            episodes: c.episodes,
+            returns,
+        })?;
+        sum.episodes += 1;
+        sum.last_version = policy.version;
+        if sum.first_version == 0 {
+            sum.first_version = policy.version;
+        }
+        last_version = policy.version;
+        next_at = (c.episodes / every + 1) * every;
+    }
+    sum.versions_loaded = policy.loaded;
+    Ok(sum)
+}

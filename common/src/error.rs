@@ -20,6 +20,9 @@ pub enum CommonError {
     /// Weights could not be encoded or decoded.
     #[error("weights: {0}")]
     Weights(String),
+    /// A run directory is missing, incomplete or already used; the message says which.
+    #[error("run directory: {0}")]
+    RunDir(String),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

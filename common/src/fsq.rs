@@ -1,1 +1,144 @@
-//! (being written)
+//! Finite Scalar Quantization (Mentzer et al. 2023) as REFERENCE.md section 1 states it
+//! and as `vector_quantize_pytorch.FSQ` computes it (the tests use that as the oracle).
+//!
+//! A latent of `d` dimensions with `c` channels each is a tensor `[..., d * c]`; channel
+//! `i` has `L_i` levels. Per channel, with eps = 1e-3:
+//! `half_l = (L - 1)(1 + eps) / 2`, `offset = 0.5` for even L else 0,
+//! `shift = atanh(offset / half_l)`, `bound(v) = tanh(v + shift) * half_l - offset`,
+//! `q = round_ste(bound(v))`, `code = q / floor(L / 2)`.
+
+use tch::{Kind, Tensor};
+
+/// The eps of the bound (the reference library's default).
+const EPS: f64 = 1e-3;
+
+/// FSQ with a fixed levels list; holds no trainable parameters.
+#[derive(Debug)]
+pub struct Fsq {
+    levels: Vec<i64>,
+    /// `half_l` per channel, `[c]`.
+    half_l: Tensor,
+    /// `offset` per channel, `[c]`.
+    offset: Tensor,
+    /// `shift` per channel, `[c]`.
+    shift: Tensor,
+    /// `floor(L / 2)` per channel, `[c]`.
+    half_width: Tensor,
+    /// Mixed-radix basis `[1, L_1, L_1 L_2, ...]`, `[c]`, i64.
+    basis: Tensor,
+}
+
+impl Clone for Fsq {
+    fn clone(&self) -> Self {
+        Self::new(&self.levels, self.half_l.device())
+    }
+}
+
+impl Fsq {
+    /// FSQ for `levels` (each at least 2), constants on `device`.
+    pub fn new(levels: &[i64], device: tch::Device) -> Self {
+        // The constants are computed with libtorch's f32 arithmetic in the reference's
+        // order of operations (int32 levels tensor, Python-float eps), so that they are
+        // bit-identical to the oracle's buffers and rounding ties fall the same way.
+        let l = Tensor::from_slice(&levels.iter().map(|&l| l as i32).collect::<Vec<i32>>());
+        let half_l = (&l - 1) * (1.0 + EPS) / 2.0;
+        let even = l.remainder(2).eq(0);
+        let offset = even.to_kind(Kind::Float) * 0.5;
+        let shift = (&offset / &half_l).atanh();
+        let half_width = l.floor_divide_scalar(2).to_kind(Kind::Float);
+        let mut basis = Vec::with_capacity(levels.len());
+        let mut acc = 1i64;
+        for &lv in levels {
+            basis.push(acc);
+            acc *= lv;
+        }
+        let d = |t: Tensor| t.to_kind(Kind::Float).to_device(device);
+        Self {
+            levels: levels.to_vec(),
+            half_l: d(half_l),
+            offset: d(offset),
+            shift: d(shift),
+            half_width: d(half_width),
+            basis: Tensor::from_slice(&basis).to_device(device),
+        }
+    }
+
+    /// The levels list.
+    pub fn levels(&self) -> &[i64] {
+        &self.levels
+    }
+
+    /// Channels per latent dimension, `c`.
+    pub fn channels(&self) -> i64 {
+        self.levels.len() as i64
+    }
+
+    /// Codebook size per latent dimension, `prod L_i`.
+    pub fn codebook_size(&self) -> i64 {
+        self.levels.iter().product()
+    }
+
+    /// Quantises `x: [..., d * c]` to normalised codes `[..., d * c]`, with
+    /// straight-through gradients (the gradient of the bound passes the rounding).
+    pub fn quantize(&self, x: &Tensor) -> Tensor {
+        let shape = x.size();
+        let c = self.channels();
+        let last = *shape.last().expect("FSQ input has at least one dimension");
+        assert!(last % c == 0, "FSQ input's last dimension {last} is not a multiple of {c}");
+        let mut grouped = shape.clone();
+        *grouped.last_mut().unwrap() = last / c;
+        grouped.push(c);
+        let v = x.reshape(grouped.as_slice());
+        let bounded = (v + &self.shift).tanh() * &self.half_l - &self.offset;
+        // round_ste(x) = x + stopgrad(round(x) - x)
+        let q = &bounded + (bounded.round() - &bounded).detach();
+        (q / &self.half_width).reshape(shape.as_slice())
+    }
+
+    /// Level index of every channel, `{0, ..., L_i - 1}`, of normalised codes
+    /// `[..., d * c]`; returns `[..., d, c]` as i64.
+    pub fn level_indices(&self, codes: &Tensor) -> Tensor {
+        let shape = codes.size();
+        let c = self.channels();
+        let mut grouped = shape.clone();
+        *grouped.last_mut().unwrap() /= c;
+        grouped.push(c);
+        (codes.reshape(grouped.as_slice()) * &self.half_width + &self.half_width)
+            .round()
+            .to_kind(Kind::Int64)
+    }
+
+    /// Code index per latent dimension, `sum_i level_i * basis_i` in `{0, ..., |C|-1}`,
+    /// of normalised codes `[..., d * c]`; returns `[..., d]` as i64.
+    pub fn indices(&self, codes: &Tensor) -> Tensor {
+        (self.level_indices(codes) * &self.basis).sum_dim_intlist(-1, false, Kind::Int64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn even_level_grid_is_the_reference_grid() {
+        let f = Fsq::new(&[8], tch::Device::Cpu);
+        let x = Tensor::linspace(-20.0, 20.0, 2001, (Kind::Float, tch::Device::Cpu)).view([-1, 1]);
+        let codes = f.quantize(&x);
+        let uniq: Vec<f32> = Vec::try_from(codes.flatten(0, -1).unique_dim(0, true, false, false).0)
+            .unwrap();
+        let want: Vec<f32> = (-4..4).map(|i| i as f32 / 4.0).collect();
+        assert_eq!(uniq, want);
+        let idx: Vec<i64> = Vec::try_from(f.indices(&codes.narrow(0, 0, 1)).flatten(0, -1)).unwrap();
+        assert_eq!(idx, vec![0]);
+    }
+
+    #[test]
+    fn index_uses_mixed_radix_basis() {
+        let f = Fsq::new(&[8, 6, 5], tch::Device::Cpu);
+        // Codes with level indices (7, 0, 4): 7 * 1 + 0 * 8 + 4 * 48 = 199.
+        let codes = Tensor::from_slice(&[3.0f32 / 4.0, -1.0, 1.0]).view([1, 3]);
+        let idx: Vec<i64> = Vec::try_from(f.indices(&codes).flatten(0, -1)).unwrap();
+        assert_eq!(idx, vec![199]);
+        assert_eq!(f.codebook_size(), 240);
+    }
+}

@@ -1,1 +1,432 @@
-//! (being written)
+//! The networks of iQRL (paper Appendix B): MLP blocks, the encoder with FSQ, the latent
+//! dynamics, the actor, the critic ensemble, and [`ActingPolicy`] (encoder + actor, what
+//! an actor process runs).
+//!
+//! Every hidden layer is Linear -> LayerNorm -> Mish, the last layer a plain Linear.
+//! Parameter names are the struct fields' paths, e.g. `encoder.0.linear.weight`,
+//! `encoder.1.weight`, `actor.2.bias`, `critic.0.weight` (tch joins path parts with `.`).
+//! The encoder and the critics are initialised orthogonally (gain 1, zero bias), so the
+//! latent has full rank at the start (paper Section 3); the other networks use PyTorch's
+//! default `nn.Linear` initialisation (uniform in +-1/sqrt(fan_in)).
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+use crate::config::Config;
+use crate::fsq::Fsq;
+
+/// How the weights of a layer are initialised.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LayerInit {
+    /// Orthogonal weights (gain 1), zero bias.
+    Orthogonal,
+    /// PyTorch's `nn.Linear` default: weights and bias uniform in +-1/sqrt(fan_in).
+    TorchDefault,
+}
+
+fn linear(p: &nn::Path, inp: i64, out: i64, init: LayerInit) -> nn::Linear {
+    let bound = 1.0 / (inp as f64).sqrt();
+    let cfg = match init {
+        LayerInit::Orthogonal => nn::LinearConfig {
+            ws_init: nn::Init::Orthogonal { gain: 1.0 },
+            bs_init: Some(nn::Init::Const(0.0)),
+            bias: true,
+        },
+        LayerInit::TorchDefault => nn::LinearConfig {
+            ws_init: nn::Init::Uniform { lo: -bound, up: bound },
+            bs_init: Some(nn::Init::Uniform { lo: -bound, up: bound }),
+            bias: true,
+        },
+    };
+    nn::linear(p, inp, out, cfg)
+}
+
+/// Linear -> LayerNorm -> Mish. `[.., in] -> [.., out]`.
+#[derive(Debug)]
+pub struct NormedLinear {
+    /// `linear.weight [out, in]`, `linear.bias [out]`.
+    pub linear: nn::Linear,
+    /// `norm.weight [out]`, `norm.bias [out]`.
+    pub norm: nn::LayerNorm,
+}
+
+impl NormedLinear {
+    /// A block under `p`.
+    pub fn new(p: &nn::Path, inp: i64, out: i64, init: LayerInit) -> Self {
+        Self {
+            linear: linear(&(p / "linear"), inp, out, init),
+            norm: nn::layer_norm(p / "norm", vec![out], Default::default()),
+        }
+    }
+}
+
+impl Module for NormedLinear {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        self.norm.forward(&self.linear.forward(x)).mish()
+    }
+}
+
+/// An MLP: hidden [`NormedLinear`] blocks `0..k`, then a plain Linear `k`.
+#[derive(Debug)]
+pub struct Mlp {
+    /// Hidden blocks, paths `0`, `1`, ...
+    pub hidden: Vec<NormedLinear>,
+    /// Output layer, path `k` (the number of hidden blocks).
+    pub out: nn::Linear,
+}
+
+impl Mlp {
+    /// `[.., inp] -> [.., out]` with hidden sizes `dims`.
+    pub fn new(p: &nn::Path, inp: i64, dims: &[i64], out: i64, init: LayerInit) -> Self {
+        let mut hidden = Vec::with_capacity(dims.len());
+        let mut last = inp;
+        for (i, &d) in dims.iter().enumerate() {
+            hidden.push(NormedLinear::new(&(p / i), last, d, init));
+            last = d;
+        }
+        let out = linear(&(p / dims.len()), last, out, init);
+        Self { hidden, out }
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let mut h = x.shallow_clone();
+        for b in &self.hidden {
+            h = b.forward(&h);
+        }
+        self.out.forward(&h)
+    }
+}
+
+/// The encoder `z = f(e_theta(o))`: `[.., obs] -> [.., latent]`.
+///
+/// `encoder.enabled = false` makes it the identity (plain TD3 on observations);
+/// `encoder.quantize = false` drops FSQ (the no-quantisation ablation).
+#[derive(Debug)]
+pub struct Encoder {
+    /// The MLP `[obs] -> hidden -> [d * c]`; `None` when representation learning is off.
+    pub mlp: Option<Mlp>,
+    /// FSQ applied to the MLP's output; `None` without quantisation.
+    pub fsq: Option<Fsq>,
+    latent: i64,
+}
+
+impl Encoder {
+    /// The encoder of `cfg` under `p` for observations of `obs_dim`.
+    pub fn new(p: &nn::Path, cfg: &Config, obs_dim: i64) -> Self {
+        let e = &cfg.encoder;
+        if !e.enabled {
+            return Self { mlp: None, fsq: None, latent: obs_dim };
+        }
+        let latent = e.latent_dim * cfg.fsq_channels();
+        let mlp = Mlp::new(p, obs_dim, &e.mlp_dims, latent, LayerInit::Orthogonal);
+        let fsq = e.quantize.then(|| Fsq::new(&e.fsq_levels, p.device()));
+        Self { mlp: Some(mlp), fsq, latent }
+    }
+
+    /// Size of the latent `z` (d * c; obs_dim when the encoder is off).
+    pub fn latent_size(&self) -> i64 {
+        self.latent
+    }
+
+    /// Applies the quantiser `f` (identity without FSQ).
+    pub fn quantize(&self, x: &Tensor) -> Tensor {
+        match &self.fsq {
+            Some(f) => f.quantize(x),
+            None => x.shallow_clone(),
+        }
+    }
+}
+
+impl Module for Encoder {
+    fn forward(&self, obs: &Tensor) -> Tensor {
+        match &self.mlp {
+            Some(m) => self.quantize(&m.forward(obs)),
+            None => obs.shallow_clone(),
+        }
+    }
+}
+
+/// The latent dynamics `d_phi`: `z_next = f(z + d_phi(z, a))`.
+#[derive(Debug)]
+pub struct Dynamics {
+    /// The MLP `[latent + act] -> hidden -> [latent]`.
+    pub mlp: Mlp,
+}
+
+impl Dynamics {
+    /// Dynamics under `p`.
+    pub fn new(p: &nn::Path, cfg: &Config, latent: i64, action_dim: i64) -> Self {
+        let dims = &cfg.encoder.dynamics_mlp_dims;
+        Self { mlp: Mlp::new(p, latent + action_dim, dims, latent, LayerInit::TorchDefault) }
+    }
+
+    /// The residual before quantisation, `z + d_phi(z, a)`: `[B, latent], [B, act] ->
+    /// [B, latent]`; the caller applies `f` (the encoder's quantiser).
+    pub fn residual(&self, z: &Tensor, a: &Tensor) -> Tensor {
+        z + self.mlp.forward(&Tensor::cat(&[z, a], -1))
+    }
+}
+
+/// The deterministic actor `pi_eta`: `[.., latent] -> [.., act]` inside the bounds.
+#[derive(Debug)]
+pub struct Actor {
+    /// The MLP `[latent] -> hidden -> [act]`.
+    pub mlp: Mlp,
+    /// `(high - low) / 2`, `[act]`.
+    pub scale: Tensor,
+    /// `(high + low) / 2`, `[act]`.
+    pub center: Tensor,
+    /// `low`, `[act]`.
+    pub low: Tensor,
+    /// `high`, `[act]`.
+    pub high: Tensor,
+}
+
+impl Actor {
+    /// An actor under `p` for action bounds `low..high`.
+    pub fn new(
+        p: &nn::Path,
+        cfg: &Config,
+        latent: i64,
+        action_low: &[f32],
+        action_high: &[f32],
+    ) -> Self {
+        let dev = p.device();
+        let low = Tensor::from_slice(action_low).to_device(dev);
+        let high = Tensor::from_slice(action_high).to_device(dev);
+        let act = action_low.len() as i64;
+        Self {
+            mlp: Mlp::new(p, latent, &cfg.td3.mlp_dims, act, LayerInit::TorchDefault),
+            scale: (&high - &low) / 2.0,
+            center: (&high + &low) / 2.0,
+            low,
+            high,
+        }
+    }
+
+    /// Adds Gaussian noise of std `noise_std x scale`, clipped to the bounds.
+    /// Always clamps, so that rounding never puts a deterministic action out of bounds.
+    pub fn explore(&self, a: &Tensor, noise_std: f64) -> Tensor {
+        let a = if noise_std > 0.0 { a + a.randn_like() * noise_std * &self.scale } else { a.shallow_clone() };
+        a.clamp_tensor(Some(&self.low), Some(&self.high))
+    }
+}
+
+impl Module for Actor {
+    fn forward(&self, z: &Tensor) -> Tensor {
+        self.mlp.forward(z).tanh() * &self.scale + &self.center
+    }
+}
+
+/// `E` linear layers applied in one batched matmul: weights `[E, in, out]`, bias
+/// `[E, 1, out]`. `[E, B, in] -> [E, B, out]`.
+#[derive(Debug)]
+pub struct EnsembleLinear {
+    /// `weight [E, in, out]`.
+    pub weight: Tensor,
+    /// `bias [E, 1, out]`.
+    pub bias: Tensor,
+}
+
+impl EnsembleLinear {
+    /// `e` orthogonally initialised layers (each member's `[out, in]` matrix is
+    /// orthogonal, as with `E` separate `nn.Linear`s), zero bias.
+    pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64) -> Self {
+        let w: Vec<Tensor> = (0..e)
+            .map(|_| {
+                nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[out, inp], p.device()).tr()
+            })
+            .collect();
+        let weight = p.var_copy("weight", &Tensor::stack(&w, 0));
+        let bias = p.zeros("bias", &[e, 1, out]);
+        Self { weight, bias }
+    }
+
+    /// `[E, B, in] -> [E, B, out]` in one `baddbmm`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.bias.baddbmm(x, &self.weight, 1.0, 1.0)
+    }
+
+    /// Member `k` alone, `[B, in] -> [B, out]` (the straightforward reference path).
+    pub fn forward_member(&self, k: i64, x: &Tensor) -> Tensor {
+        x.matmul(&self.weight.get(k)) + self.bias.get(k)
+    }
+}
+
+/// [`EnsembleLinear`] -> per-member LayerNorm -> Mish. `[E, B, in] -> [E, B, out]`.
+#[derive(Debug)]
+pub struct EnsembleNormedLinear {
+    /// `linear.weight [E, in, out]`, `linear.bias [E, 1, out]`.
+    pub linear: EnsembleLinear,
+    /// `norm.weight [E, 1, out]`.
+    pub norm_weight: Tensor,
+    /// `norm.bias [E, 1, out]`.
+    pub norm_bias: Tensor,
+}
+
+impl EnsembleNormedLinear {
+    /// A block of `e` members under `p`.
+    pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64) -> Self {
+        let n = p / "norm";
+        Self {
+            linear: EnsembleLinear::new(&(p / "linear"), e, inp, out),
+            norm_weight: n.ones("weight", &[e, 1, out]),
+            norm_bias: n.zeros("bias", &[e, 1, out]),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let h = self.linear.forward(x);
+        let out = *h.size().last().unwrap();
+        let t: Option<&Tensor> = None;
+        (h.layer_norm([out], t, t, 1e-5, true) * &self.norm_weight + &self.norm_bias).mish()
+    }
+
+    fn forward_member(&self, k: i64, x: &Tensor) -> Tensor {
+        let h = self.linear.forward_member(k, x);
+        let out = *h.size().last().unwrap();
+        let w = self.norm_weight.get(k).squeeze_dim(0);
+        let b = self.norm_bias.get(k).squeeze_dim(0);
+        h.layer_norm([out], Some(&w), Some(&b), 1e-5, true).mish()
+    }
+}
+
+/// The critic ensemble `q_psi_k(z, a)`, `k = 1..E`, evaluated as one batched module.
+/// `[B, latent], [B, act] -> [E, B]`.
+#[derive(Debug)]
+pub struct CriticEnsemble {
+    /// Hidden blocks, paths `0`, `1`, ...
+    pub hidden: Vec<EnsembleNormedLinear>,
+    /// Output layer `[E, hidden, 1]`, path `k`.
+    pub out: EnsembleLinear,
+    members: i64,
+}
+
+impl CriticEnsemble {
+    /// `cfg.td3.num_critics` critics under `p`.
+    pub fn new(p: &nn::Path, cfg: &Config, latent: i64, action_dim: i64) -> Self {
+        let e = cfg.td3.num_critics as i64;
+        let mut last = latent + action_dim;
+        let mut hidden = Vec::new();
+        for (i, &d) in cfg.td3.mlp_dims.iter().enumerate() {
+            hidden.push(EnsembleNormedLinear::new(&(p / i), e, last, d));
+            last = d;
+        }
+        let out = EnsembleLinear::new(&(p / cfg.td3.mlp_dims.len()), e, last, 1);
+        Self { hidden, out, members: e }
+    }
+
+    /// Number of critics `E`.
+    pub fn members(&self) -> i64 {
+        self.members
+    }
+
+    /// All critics at once: `[B, latent], [B, act] -> [E, B]`.
+    pub fn forward(&self, z: &Tensor, a: &Tensor) -> Tensor {
+        let x = Tensor::cat(&[z, a], -1);
+        let s = x.size();
+        let mut h = x.unsqueeze(0).expand([self.members, s[0], s[1]], false);
+        for b in &self.hidden {
+            h = b.forward(&h);
+        }
+        self.out.forward(&h).squeeze_dim(-1)
+    }
+
+    /// Critic `k` alone: `[B, latent], [B, act] -> [B]` (the reference path).
+    pub fn forward_member(&self, k: i64, z: &Tensor, a: &Tensor) -> Tensor {
+        let mut h = Tensor::cat(&[z, a], -1);
+        for b in &self.hidden {
+            h = b.forward_member(k, &h);
+        }
+        self.out.forward_member(k, &h).squeeze_dim(-1)
+    }
+}
+
+/// What an actor process runs: the encoder and the actor. Parameters live under
+/// `encoder.*` and `actor.*` of the path it is built on.
+#[derive(Debug)]
+pub struct ActingPolicy {
+    /// `z = f(e(o))`.
+    pub encoder: Encoder,
+    /// `a = pi(z)`.
+    pub actor: Actor,
+}
+
+impl ActingPolicy {
+    /// Builds both networks under `p / "encoder"` and `p / "actor"`.
+    pub fn new(
+        p: &nn::Path,
+        cfg: &Config,
+        obs_dim: usize,
+        action_dim: usize,
+        action_low: &[f32],
+        action_high: &[f32],
+    ) -> Self {
+        assert_eq!(action_low.len(), action_dim, "action_low has the wrong length");
+        assert_eq!(action_high.len(), action_dim, "action_high has the wrong length");
+        let encoder = Encoder::new(&(p / "encoder"), cfg, obs_dim as i64);
+        let actor =
+            Actor::new(&(p / "actor"), cfg, encoder.latent_size(), action_low, action_high);
+        Self { encoder, actor }
+    }
+
+    /// Actions for `obs: [B, obs]` -> `[B, act]` within the bounds; `noise_std` 0 is the
+    /// deterministic policy, otherwise Gaussian noise of std `noise_std x scale`, clipped.
+    pub fn act(&self, obs: &Tensor, noise_std: f64) -> Tensor {
+        tch::no_grad(|| {
+            let obs = obs.to_kind(Kind::Float);
+            let a = self.actor.forward(&self.encoder.forward(&obs));
+            self.actor.explore(&a, noise_std)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> Config {
+        let mut c = Config::default();
+        c.encoder.latent_dim = 16;
+        c.td3.mlp_dims = vec![32, 32];
+        c.encoder.dynamics_mlp_dims = vec![32];
+        c.encoder.mlp_dims = vec![32];
+        c
+    }
+
+    #[test]
+    fn acting_policy_names_and_bounds() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let low = [-2.0f32, 0.0];
+        let high = [2.0f32, 1.0];
+        let pi = ActingPolicy::new(&vs.root(), &cfg(), 5, 2, &low, &high);
+        let mut names: Vec<String> = vs.variables().into_keys().collect();
+        names.sort();
+        assert!(names.iter().all(|n| n.starts_with("encoder.") || n.starts_with("actor.")));
+        assert!(names.contains(&"encoder.0.linear.weight".to_string()), "{names:?}");
+        assert!(names.contains(&"encoder.1.weight".to_string()), "{names:?}");
+        assert!(names.contains(&"actor.2.bias".to_string()), "{names:?}");
+        let obs = Tensor::randn([64, 5], (Kind::Float, tch::Device::Cpu)) * 10.0;
+        let a = pi.act(&obs, 5.0);
+        assert_eq!(a.size(), vec![64, 2]);
+        let lo: Vec<f32> = Vec::try_from(a.amin(0, false)).unwrap();
+        let hi: Vec<f32> = Vec::try_from(a.amax(0, false)).unwrap();
+        assert!(lo[0] >= -2.0 && lo[1] >= 0.0 && hi[0] <= 2.0 && hi[1] <= 1.0, "{lo:?} {hi:?}");
+    }
+
+    #[test]
+    fn ensemble_equals_members() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let q = CriticEnsemble::new(&(vs.root() / "critic"), &cfg(), 10, 3);
+        let z = Tensor::randn([7, 10], (Kind::Float, tch::Device::Cpu));
+        let a = Tensor::randn([7, 3], (Kind::Float, tch::Device::Cpu));
+        let all = q.forward(&z, &a);
+        for k in 0..2 {
+            let one = q.forward_member(k, &z, &a);
+            let d = f64::try_from((all.get(k) - one).abs().max()).unwrap();
+            assert!(d < 1e-5, "member {k}: {d}");
+        }
+    }
+}

@@ -1,1 +1,186 @@
-//! (being written)
+//! Atomic checkpoints of everything a run needs to resume: every network (online and
+//! target), the optimiser moments and step counts, the update counter, the sampling
+//! RNG, the caller's counters (`extra`, e.g. env steps and episodes), optionally the
+//! replay buffer.
+//!
+//! Layout of one checkpoint `CKPT_DIR/ckpt-<updates>/`:
+//! `networks.safetensors` (tensor names `<role>/<parameter>`, roles as
+//! [`crate::agent::Agent::stores`]), `optimisers.safetensors` (`<role>/m.<param>`,
+//! `<role>/v.<param>`), `state.json`, and `replay.bin` when asked for. It is written to
+//! a temporary folder, every file fsynced, then renamed into place; `CKPT_DIR/latest`
+//! (replaced by rename too) names the newest one. A crash leaves either the old or the
+//! new checkpoint, never half of one.
+//!
+//! libtorch's own RNG (exploration and smoothing noise) is not saved: a restored agent
+//! reseeds it with `seed + updates`, so a resumed run is reproducible but not the
+//! continuation of the same noise stream.
+
+use std::collections::HashMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use iqrl_common::weights;
+
+use crate::agent::Agent;
+use crate::error::{LearnerError, Result};
+use crate::replay::ReplayBuffer;
+
+#[derive(Debug, Serialize, Deserialize)]
+struct State {
+    updates: u64,
+    optimiser_steps: HashMap<String, u64>,
+    rng_seed: [u8; 32],
+    rng_stream: u64,
+    rng_word_pos: String,
+    config: String,
+    extra: serde_json::Value,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
+    move |source| LearnerError::Io { path: path.display().to_string(), source }
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+fn sync_dir(path: &Path) -> Result<()> {
+    fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
+}
+
+/// Writes a checkpoint of `agent` (and `replay` if given) under `dir`; returns its path.
+pub fn save(
+    dir: &Path,
+    agent: &mut Agent,
+    extra: &serde_json::Value,
+    replay: Option<&ReplayBuffer>,
+) -> Result<PathBuf> {
+    fs::create_dir_all(dir).map_err(io(dir))?;
+    let name = format!("ckpt-{:010}", agent.updates());
+    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+
+    let mut nets: Vec<(String, Tensor)> = Vec::new();
+    for (role, vs) in agent.stores() {
+        for (n, t) in vs.variables() {
+            nets.push((format!("{role}/{n}"), t));
+        }
+    }
+    write_synced(&tmp.join("networks.safetensors"), &weights::encode_named(&nets)?)?;
+    let mut opt_tensors = Vec::new();
+    let mut steps = HashMap::new();
+    for (role, opt) in agent.optimisers_mut() {
+        let (tensors, step) = opt.state();
+        steps.insert(role.to_string(), step);
+        opt_tensors.extend(tensors.into_iter().map(|(n, t)| (format!("{role}/{n}"), t)));
+    }
+    write_synced(&tmp.join("optimisers.safetensors"), &weights::encode_named(&opt_tensors)?)?;
+    if let Some(r) = replay {
+        let path = tmp.join("replay.bin");
+        let mut f = std::io::BufWriter::new(fs::File::create(&path).map_err(io(&path))?);
+        r.write_to(&mut f).map_err(io(&path))?;
+        let f = f.into_inner().map_err(|e| LearnerError::Io {
+            path: path.display().to_string(),
+            source: e.into_error(),
+        })?;
+        f.sync_all().map_err(io(&path))?;
+    }
+    let updates = agent.updates();
+    let config = agent.config().to_toml_string();
+    let rng: &ChaCha8Rng = agent.rng_mut();
+    let state = State {
+        updates,
+        optimiser_steps: steps,
+        rng_seed: rng.get_seed(),
+        rng_stream: rng.get_stream(),
+        rng_word_pos: rng.get_word_pos().to_string(),
+        config,
+        extra: extra.clone(),
+    };
+    let json = serde_json::to_vec_pretty(&state).expect("state serialises");
+    write_synced(&tmp.join("state.json"), &json)?;
+    sync_dir(&tmp)?;
+    let fin = dir.join(&name);
+    if fin.exists() {
+        fs::remove_dir_all(&fin).map_err(io(&fin))?;
+    }
+    fs::rename(&tmp, &fin).map_err(io(&fin))?;
+    let latest_tmp = dir.join(".latest.tmp");
+    write_synced(&latest_tmp, name.as_bytes())?;
+    fs::rename(&latest_tmp, dir.join("latest")).map_err(io(dir))?;
+    sync_dir(dir)?;
+    Ok(fin)
+}
+
+/// The newest checkpoint under `dir` (from `dir/latest`), if any.
+pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
+    let p = dir.join("latest");
+    if !p.exists() {
+        return Ok(None);
+    }
+    let name = fs::read_to_string(&p).map_err(io(&p))?;
+    Ok(Some(dir.join(name.trim())))
+}
+
+/// Restores `agent` from the checkpoint at `path`; returns the caller's `extra` and the
+/// replay buffer if the checkpoint holds one. The agent must have been built with the
+/// same network settings (a mismatch is an error naming the tensor).
+pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option<ReplayBuffer>)> {
+    let sp = path.join("state.json");
+    let text = fs::read(&sp).map_err(io(&sp))?;
+    let state: State = serde_json::from_slice(&text)
+        .map_err(|e| LearnerError::Checkpoint(format!("{}: {e}", sp.display())))?;
+    let np = path.join("networks.safetensors");
+    let nets = weights::decode(&fs::read(&np).map_err(io(&np))?)?;
+    for (role, vs) in agent.stores() {
+        let prefix = format!("{role}/");
+        let mine: HashMap<String, Tensor> = nets
+            .iter()
+            .filter_map(|(n, t)| n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone())))
+            .collect();
+        weights::copy_into(vs, &mine)?;
+    }
+    let op = path.join("optimisers.safetensors");
+    let opts = weights::decode(&fs::read(&op).map_err(io(&op))?)?;
+    for (role, opt) in agent.optimisers_mut() {
+        let prefix = format!("{role}/");
+        let mine: HashMap<String, Tensor> = opts
+            .iter()
+            .filter_map(|(n, t)| n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone())))
+            .collect();
+        let step = state.optimiser_steps.get(role).copied().unwrap_or(0);
+        opt.load_state(&mine, step).map_err(LearnerError::Checkpoint)?;
+    }
+    agent.set_updates(state.updates);
+    {
+        use rand::SeedableRng;
+        let rng = agent.rng_mut();
+        let mut r = ChaCha8Rng::from_seed(state.rng_seed);
+        r.set_stream(state.rng_stream);
+        let pos: u128 = state
+            .rng_word_pos
+            .parse()
+            .map_err(|e| LearnerError::Checkpoint(format!("rng_word_pos: {e}")))?;
+        r.set_word_pos(pos);
+        *rng = r;
+    }
+    tch::manual_seed((agent.config().train.seed + state.updates) as i64);
+    let rp = path.join("replay.bin");
+    let replay = if rp.exists() {
+        let mut f = std::io::BufReader::new(fs::File::open(&rp).map_err(io(&rp))?);
+        Some(ReplayBuffer::read_from(&mut f).map_err(io(&rp))?)
+    } else {
+        None
+    };
+    Ok((state.extra, replay))
+}

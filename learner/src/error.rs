@@ -12,6 +12,18 @@ pub enum LearnerError {
     /// A tensor operation failed inside libtorch.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+    /// A metrics log (CSV, TensorBoard) was used wrongly; the message names the file.
+    #[error("metrics: {0}")]
+    Metrics(String),
+    /// The replay buffer was fed or asked something it cannot do; the message says what.
+    #[error("replay: {0}")]
+    Replay(String),
+    /// A checkpoint is missing, incomplete or does not match this run's config.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    /// The learner service could not start or stopped; the message says why.
+    #[error("service: {0}")]
+    Service(String),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

@@ -1,12 +1,271 @@
-//! `iqrl local`: learner, N actors and an evaluator as child processes on loopback.
+//! `iqrl local`: a learner, N train actors and one evaluator as child processes of
+//! this binary on loopback; prints progress; stops them all cleanly at the end (the
+//! learner reports the budget spent and the final evaluation) or on Ctrl-C (SIGTERM to
+//! every child: the learner writes its final checkpoint).
+//!
+//! With no flags it trains the default task with the default budget, chosen so that
+//! the eval return rises clearly within about 15 minutes on a 2-core CPU (see README).
 
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
 use clap::Args;
+
+/// Task of a bare `iqrl local`.
+pub const DEFAULT_TASK: &str = "cartpole-balance";
+/// Env-step budget of a bare `iqrl local` (with [`DEFAULT_TASK`]).
+pub const DEFAULT_ENV_STEPS: u64 = 40_000;
+/// Settings of a bare `iqrl local`: smaller networks than the paper's so the 2-core
+/// CPU does the update budget in time (`--task` without these flags runs the paper's).
+pub const DEFAULT_QUICK_SETS: &[&str] = &[
+    "td3.mlp_dims=[256, 256]",
+    "encoder.dynamics_mlp_dims=[256, 256]",
+    "encoder.latent_dim=128",
+    "train.random_episodes=4",
+    "explore.decay_episodes=20",
+];
 
 /// Flags of this command.
 #[derive(Debug, Args)]
-pub struct LocalArgs {}
+pub struct LocalArgs {
+    /// Task (default: cartpole-balance with the quick settings).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Train actor processes.
+    #[arg(long, default_value_t = 1)]
+    pub actors: usize,
+    /// Environments per train actor.
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
+    /// Env-step budget (default: 40000 for the default task, else train.env_steps).
+    #[arg(long)]
+    pub env_steps: Option<u64>,
+    /// No evaluator process.
+    #[arg(long)]
+    pub no_eval: bool,
+    /// Run directory (default: system.runs_dir/<task>-local-<time>).
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: Option<PathBuf>,
+    /// A TOML file with any subset of the config's keys.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override one key (repeatable), passed to the learner.
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Seconds between progress lines.
+    #[arg(long, default_value_t = 10)]
+    pub progress_every: u64,
+}
+
+struct Proc {
+    name: String,
+    child: Child,
+}
 
 /// Runs the command.
-pub fn run(_a: LocalArgs) -> anyhow::Result<()> {
-    anyhow::bail!("not built yet")
+pub fn run(a: LocalArgs) -> anyhow::Result<()> {
+    let quick = a.task.is_none();
+    let task = a.task.clone().unwrap_or_else(|| DEFAULT_TASK.to_string());
+    let mut sets: Vec<String> = Vec::new();
+    if quick {
+        sets.extend(DEFAULT_QUICK_SETS.iter().map(|s| s.to_string()));
+    }
+    sets.extend(a.set.iter().cloned());
+    let env_steps = a.env_steps.or(quick.then_some(DEFAULT_ENV_STEPS));
+    let run_dir = match &a.run_dir {
+        Some(d) => d.clone(),
+        None => {
+            let stamp = iqrl_common::rundir::utc_stamp(std::time::SystemTime::now());
+            PathBuf::from("runs").join(format!("{task}-local-{stamp}"))
+        }
+    };
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let exe = std::env::current_exe().context("finding the iqrl binary")?;
+    let addr_file = run_dir.join("learner.addr");
+
+    let mut learner_cmd = Command::new(&exe);
+    learner_cmd.args(["learner", "--task", &task, "--listen", "127.0.0.1:0"]);
+    learner_cmd.arg("--addr-file").arg(&addr_file).arg("--run-dir").arg(&run_dir);
+    learner_cmd.args(["--wait-final-eval", if a.no_eval { "0" } else { "900" }]);
+    if let Some(n) = env_steps {
+        learner_cmd.args(["--env-steps", &n.to_string()]);
+    }
+    if let Some(c) = &a.config {
+        learner_cmd.arg("--config").arg(c);
+    }
+    for s in &sets {
+        learner_cmd.args(["--set", s]);
+    }
+    println!("run directory: {}", run_dir.display());
+    let mut procs = vec![spawn("learner", learner_cmd, &logs)?];
+
+    let stop = Arc::new(AtomicBool::new(false));
+    watch_signals(stop.clone());
+    let addr = wait_for_addr(&addr_file, &mut procs[0], &stop)?;
+    let url = format!("http://{addr}");
+    println!("learner listening on {url}; starting {} actor(s) and {} evaluator", a.actors, if a.no_eval { 0 } else { 1 });
+    for i in 0..a.actors {
+        let mut c = Command::new(&exe);
+        c.args(["actor", "--learner", &url, "--role", "train", "--envs", &a.envs.to_string()]);
+        procs.push(spawn(&format!("actor-{i}"), c, &logs)?);
+    }
+    if !a.no_eval {
+        let mut c = Command::new(&exe);
+        c.args(["actor", "--learner", &url, "--role", "eval"]);
+        procs.push(spawn("eval", c, &logs)?);
+    }
+
+    let status_path = run_dir.join("status.json");
+    let eval_csv = run_dir.join("eval.csv");
+    let started = Instant::now();
+    let mut last_print = Instant::now() - Duration::from_secs(a.progress_every);
+    let mut learner_exit = None;
+    let mut signalled = false;
+    loop {
+        std::thread::sleep(Duration::from_millis(250));
+        if stop.load(Ordering::SeqCst) && !signalled {
+            println!("stopping: the learner writes its final checkpoint");
+            for p in &procs {
+                terminate(&p.child);
+            }
+            signalled = true;
+        }
+        for p in procs.iter_mut() {
+            if let Some(st) = p.child.try_wait()? {
+                if p.name == "learner" && learner_exit.is_none() {
+                    learner_exit = Some((st, Instant::now()));
+                }
+            }
+        }
+        if last_print.elapsed() >= Duration::from_secs(a.progress_every) {
+            last_print = Instant::now();
+            println!("{}", progress_line(&status_path, &eval_csv, env_steps, started.elapsed()));
+        }
+        if let Some((st, at)) = learner_exit {
+            let all_done = procs.iter_mut().all(|p| matches!(p.child.try_wait(), Ok(Some(_))));
+            if all_done || at.elapsed() > Duration::from_secs(20) {
+                for p in procs.iter_mut() {
+                    if p.child.try_wait()?.is_none() {
+                        terminate(&p.child);
+                    }
+                }
+                let end = Instant::now() + Duration::from_secs(10);
+                for p in procs.iter_mut() {
+                    while p.child.try_wait()?.is_none() && Instant::now() < end {
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
+                    if p.child.try_wait()?.is_none() {
+                        let _ = p.child.kill();
+                        let _ = p.child.wait();
+                    }
+                }
+                println!("{}", progress_line(&status_path, &eval_csv, env_steps, started.elapsed()));
+                anyhow::ensure!(
+                    st.success() || signalled,
+                    "the learner failed ({st}); see {}",
+                    logs.join("learner.log").display()
+                );
+                println!("done: {}", run_dir.display());
+                return Ok(());
+            }
+        }
+    }
+}
+
+fn spawn(name: &str, mut cmd: Command, logs: &Path) -> anyhow::Result<Proc> {
+    let err = std::fs::File::create(logs.join(format!("{name}.log")))?;
+    let out = std::fs::File::create(logs.join(format!("{name}.out")))?;
+    cmd.stdin(Stdio::null()).stdout(out).stderr(err);
+    // Children get their own process group so a terminal Ctrl-C reaches only this
+    // process, which then stops them in order.
+    use std::os::unix::process::CommandExt;
+    cmd.process_group(0);
+    let child = cmd.spawn().with_context(|| format!("starting {name}"))?;
+    Ok(Proc { name: name.to_string(), child })
+}
+
+fn terminate(c: &Child) {
+    // SAFETY: kill(2) on the pid of a child we started and have not reaped.
+    unsafe {
+        libc::kill(c.id() as i32, libc::SIGTERM);
+    }
+}
+
+fn wait_for_addr(file: &Path, learner: &mut Proc, stop: &AtomicBool) -> anyhow::Result<String> {
+    let end = Instant::now() + Duration::from_secs(300);
+    loop {
+        if let Ok(s) = std::fs::read_to_string(file) {
+            if !s.trim().is_empty() {
+                return Ok(s.trim().to_string());
+            }
+        }
+        if let Some(st) = learner.child.try_wait()? {
+            anyhow::bail!("the learner exited ({st}) before listening; see its log in logs/learner.log");
+        }
+        if stop.load(Ordering::SeqCst) || Instant::now() > end {
+            terminate(&learner.child);
+            let _ = learner.child.wait();
+            anyhow::bail!("stopped before the learner was listening");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn progress_line(status: &Path, eval_csv: &Path, budget: Option<u64>, t: Duration) -> String {
+    let s: serde_json::Value = std::fs::read_to_string(status)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let st = &s["state"];
+    let steps = st["env_steps"].as_u64().unwrap_or(0);
+    let last_eval = std::fs::read_to_string(eval_csv)
+        .ok()
+        .and_then(|t| t.lines().last().map(str::to_string))
+        .filter(|l| !l.starts_with("env_step"))
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            format!("eval return {} at {} steps", f.get(2).unwrap_or(&"?"), f.first().unwrap_or(&"?"))
+        })
+        .unwrap_or_else(|| "no evaluation yet".into());
+    format!(
+        "[{:>5}s] env steps {}{}  episodes {}  updates {}  weights v{}  {}",
+        t.as_secs(),
+        steps,
+        budget.map(|b| format!("/{b}")).unwrap_or_default(),
+        st["episodes"].as_u64().unwrap_or(0),
+        st["updates"].as_u64().unwrap_or(0),
+        st["weights_version"].as_u64().unwrap_or(0),
+        last_eval
+    )
+}
+
+/// Sets `stop` on SIGINT or SIGTERM.
+pub fn watch_signals(stop: Arc<AtomicBool>) {
+    std::thread::spawn(move || {
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() else {
+            return;
+        };
+        rt.block_on(async {
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            let term = async {
+                match term.as_mut() {
+                    Some(t) => {
+                        t.recv().await;
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {},
+                _ = term => {},
+            }
+        });
+        stop.store(true, Ordering::SeqCst);
+    });
 }

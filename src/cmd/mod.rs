@@ -8,6 +8,7 @@ mod export;
 mod learner;
 mod local;
 mod plot;
+mod policy;
 mod tasks;
 mod train;
 

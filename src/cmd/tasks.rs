@@ -1,11 +1,15 @@
-//! `iqrl tasks`: every task with its sizes, read from dm_control itself.
+//! `iqrl tasks`: every task with its sizes, read from dm_control itself (all tasks
+//! loaded once, in one embedded interpreter).
 
 use clap::Args;
+use serde::Serialize;
 
 /// Flags of `iqrl tasks`.
 #[derive(Debug, Args)]
 pub struct TasksArgs {
-    /// Print a JSON array of objects with `name`, `obs_dim`, `action_dim`, `tier`.
+    /// Print a JSON array of objects with `name`, `obs_dim`, `action_dim`, `tier` (plus
+    /// `domain`, `task`, `in_paper`, `episode_env_steps` and the observation keys in
+    /// flattening order).
     #[arg(long)]
     json: bool,
     /// Only the 20 tasks of the paper's Table 3.
@@ -13,13 +17,57 @@ pub struct TasksArgs {
     paper: bool,
 }
 
-/// Lists the tasks (the dims come from the environment helper once it lands).
+/// One row of the listing.
+#[derive(Debug, Serialize)]
+struct Row {
+    name: String,
+    obs_dim: usize,
+    action_dim: usize,
+    tier: &'static str,
+    domain: String,
+    task: String,
+    in_paper: bool,
+    episode_env_steps: Option<u64>,
+    obs_keys: Vec<ObsKey>,
+}
+
+#[derive(Debug, Serialize)]
+struct ObsKey {
+    key: String,
+    shape: Vec<usize>,
+}
+
+/// Lists the tasks.
 pub fn run(a: TasksArgs) -> anyhow::Result<()> {
     let tasks: Vec<_> =
         iqrl_common::tasks::all().into_iter().filter(|t| !a.paper || t.in_paper).collect();
-    for t in tasks {
-        println!("{} {}", t.name, t.tier.as_str());
+    let names: Vec<&str> = tasks.iter().map(|t| t.name.as_str()).collect();
+    let infos = iqrl_actor::env::describe(&names, 1)?;
+    let rows: Vec<Row> = tasks
+        .into_iter()
+        .zip(infos)
+        .map(|(t, i)| Row {
+            name: t.name,
+            obs_dim: i.spec.obs_dim,
+            action_dim: i.spec.action_dim,
+            tier: t.tier.as_str(),
+            domain: t.domain,
+            task: t.task,
+            in_paper: t.in_paper,
+            episode_env_steps: i.episode_env_steps,
+            obs_keys: i.obs_keys.into_iter().map(|(key, shape)| ObsKey { key, shape }).collect(),
+        })
+        .collect();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
     }
-    let _ = a.json;
+    println!("{:<28} {:>7} {:>6}  {:<6}  paper", "task", "obs", "action", "tier");
+    for r in &rows {
+        let paper = if r.in_paper { "yes" } else { "" };
+        let line =
+            format!("{:<28} {:>7} {:>6}  {:<6}  {paper}", r.name, r.obs_dim, r.action_dim, r.tier);
+        println!("{}", line.trim_end());
+    }
     Ok(())
 }

@@ -1,0 +1,258 @@
+//! [`VecEnv`]: K dm_control environments of one task stepped in lockstep, one Python
+//! call per batch step.
+
+use pyo3::buffer::PyBuffer;
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+
+use super::{check_repeat, env_seed, python, task_info, EnvSpec, Frame, StepBatch, TaskInfo};
+use crate::error::{ActorError, Result};
+
+/// K environments of one task. The caller runs its policy for all K rows at once,
+/// then [`VecEnv::step`]s them; after an episode end it calls [`VecEnv::reset`]
+/// (dm_control's fixed time limit makes all K end on the same step).
+pub struct VecEnv {
+    info: TaskInfo,
+    num_envs: usize,
+    seeds: Vec<u64>,
+    /// The helper's `Batch` object.
+    batch: Py<PyAny>,
+    /// Per env: its episode ended (or never began); stepping it needs a reset.
+    ended: Vec<bool>,
+}
+
+impl std::fmt::Debug for VecEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VecEnv")
+            .field("task", &self.info.spec.task)
+            .field("num_envs", &self.num_envs)
+            .field("seeds", &self.seeds)
+            .finish()
+    }
+}
+
+impl VecEnv {
+    /// Loads `num_envs` environments of `task`, env `i` seeded with
+    /// `env_seed(run_seed, actor_id, i)`.
+    pub fn new(
+        task: &str,
+        num_envs: usize,
+        run_seed: u64,
+        actor_id: u64,
+        action_repeat: u32,
+    ) -> Result<Self> {
+        let seeds: Vec<u64> =
+            (0..num_envs as u64).map(|i| env_seed(run_seed, actor_id, i)).collect();
+        Self::with_seeds(task, &seeds, action_repeat)
+    }
+
+    /// Loads one environment per seed (given directly to dm_control's `random`).
+    pub fn with_seeds(task: &str, seeds: &[u64], action_repeat: u32) -> Result<Self> {
+        check_repeat(action_repeat)?;
+        if seeds.is_empty() {
+            return Err(ActorError::EnvUsage("a VecEnv needs at least one environment".into()));
+        }
+        if let Some(s) = seeds.iter().find(|&&s| s >= 1 << 32) {
+            return Err(ActorError::EnvUsage(format!(
+                "seed {s} does not fit numpy's RandomState (< 2^32)"
+            )));
+        }
+        let t = iqrl_common::tasks::find(task)?;
+        let (batch, info) = python::with_helper(|py, helper| {
+            let batch = helper
+                .getattr("Batch")
+                .and_then(|c| {
+                    c.call1((t.domain.as_str(), t.task.as_str(), seeds.to_vec(), action_repeat))
+                })
+                .map_err(|e| python::py_err(py, &t.name, e))?;
+            let spec = batch.getattr("spec").map_err(|e| python::py_err(py, &t.name, e))?;
+            let info = task_info(py, &t.name, &spec, action_repeat)?;
+            Ok((batch.unbind(), info))
+        })?;
+        tracing::debug!(task = %t.name, num_envs = seeds.len(), obs_dim = info.spec.obs_dim,
+            action_dim = info.spec.action_dim, "environments loaded");
+        Ok(Self {
+            info,
+            num_envs: seeds.len(),
+            seeds: seeds.to_vec(),
+            batch,
+            ended: vec![true; seeds.len()],
+        })
+    }
+
+    /// The task's spec.
+    pub fn spec(&self) -> &EnvSpec {
+        &self.info.spec
+    }
+
+    /// The spec with the observation layout.
+    pub fn info(&self) -> &TaskInfo {
+        &self.info
+    }
+
+    /// K.
+    pub fn num_envs(&self) -> usize {
+        self.num_envs
+    }
+
+    /// The dm_control seed of each env.
+    pub fn seeds(&self) -> &[u64] {
+        &self.seeds
+    }
+
+    /// Starts a new episode in every env; returns the first observations
+    /// (`K * obs_dim`, row-major).
+    pub fn reset(&mut self) -> Result<Vec<f32>> {
+        let n = self.num_envs * self.info.spec.obs_dim;
+        let mut buf = self.call("reset", ())?;
+        buf.truncate(n);
+        self.ended.iter_mut().for_each(|e| *e = false);
+        Ok(buf)
+    }
+
+    /// Steps every env with its row of `actions` (`K * action_dim`, row-major, each
+    /// within the spec bounds) repeated `action_repeat` times.
+    pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
+        self.check_actions(actions)?;
+        if let Some(i) = self.ended.iter().position(|&e| e) {
+            return Err(ActorError::EnvUsage(format!(
+                "{}: env {i} stepped before reset() or after its episode ended; call reset()",
+                self.info.spec.task
+            )));
+        }
+        let bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_ne_bytes()).collect();
+        let buf = self.call("step", (BytesArg(bytes),))?;
+        let (k, n) = (self.num_envs, self.num_envs * self.info.spec.obs_dim);
+        let flags = |off: usize| {
+            buf[n + off * k..n + (off + 1) * k].iter().map(|&x| x != 0.0).collect::<Vec<bool>>()
+        };
+        let batch = StepBatch {
+            reward: buf[n..n + k].to_vec(),
+            terminated: flags(1),
+            truncated: flags(2),
+            obs: buf[..n].to_vec(),
+        };
+        for i in 0..k {
+            self.ended[i] = batch.done(i);
+        }
+        Ok(batch)
+    }
+
+    /// Renders env `env_index`'s current state from camera 0.
+    pub fn render(&self, env_index: usize, height: usize, width: usize) -> Result<Frame> {
+        self.render_camera(env_index, height, width, 0)
+    }
+
+    /// Renders env `env_index`'s current state from camera `camera_id` (MuJoCo's
+    /// numbering; -1 is the free camera).
+    pub fn render_camera(
+        &self,
+        env_index: usize,
+        height: usize,
+        width: usize,
+        camera_id: i32,
+    ) -> Result<Frame> {
+        if env_index >= self.num_envs || height == 0 || width == 0 {
+            return Err(ActorError::EnvUsage(format!(
+                "render(env {env_index}, {height}x{width}): need env < {} and a non-empty size",
+                self.num_envs
+            )));
+        }
+        let task = &self.info.spec.task;
+        let rgb = python::with_helper(|py, _| {
+            let out = self
+                .batch
+                .bind(py)
+                .call_method1("render", (env_index, height, width, camera_id))
+                .map_err(|e| render_err(py, task, e))?;
+            let bytes = out.cast::<PyBytes>().map_err(|e| python::py_err(py, task, e.into()))?;
+            Ok(bytes.as_bytes().to_vec())
+        })?;
+        if rgb.len() != height * width * 3 {
+            return Err(ActorError::Python {
+                task: task.clone(),
+                message: format!("rendered {} bytes, expected {height}x{width}x3", rgb.len()),
+            });
+        }
+        Ok(Frame { height, width, rgb })
+    }
+
+    /// Calls a method of the helper's `Batch` and copies its float32 buffer out.
+    fn call<A>(&self, method: &str, args: A) -> Result<Vec<f32>>
+    where
+        A: for<'py> pyo3::call::PyCallArgs<'py>,
+    {
+        let task = &self.info.spec.task;
+        let k = self.num_envs;
+        let want = k * self.info.spec.obs_dim + 3 * k;
+        python::with_helper(|py, _| {
+            let out = self
+                .batch
+                .bind(py)
+                .call_method1(method, args)
+                .map_err(|e| python::py_err(py, task, e))?;
+            let buf = PyBuffer::<f32>::get(&out).map_err(|e| python::py_err(py, task, e))?;
+            if buf.item_count() != want {
+                return Err(ActorError::Python {
+                    task: task.clone(),
+                    message: format!(
+                        "step buffer has {} values, expected {want}",
+                        buf.item_count()
+                    ),
+                });
+            }
+            buf.to_vec(py).map_err(|e| python::py_err(py, task, e))
+        })
+    }
+
+    /// Length, NaN and bounds of a batch of actions.
+    fn check_actions(&self, actions: &[f32]) -> Result<()> {
+        let s = &self.info.spec;
+        if actions.len() != self.num_envs * s.action_dim {
+            return Err(ActorError::InvalidAction(format!(
+                "{}: got {} action values, expected {} envs x {} = {}",
+                s.task,
+                actions.len(),
+                self.num_envs,
+                s.action_dim,
+                self.num_envs * s.action_dim
+            )));
+        }
+        for (j, &a) in actions.iter().enumerate() {
+            let d = j % s.action_dim;
+            let (lo, hi) = (s.action_low[d], s.action_high[d]);
+            if !(lo..=hi).contains(&a) {
+                return Err(ActorError::InvalidAction(format!(
+                    "{}: env {} action[{d}] = {a} is outside the bounds [{lo}, {hi}] (a policy must \
+                     produce in-bounds, finite actions)",
+                    s.task,
+                    j / s.action_dim
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Bytes handed to Python as `bytes`.
+struct BytesArg(Vec<u8>);
+
+impl<'py> IntoPyObject<'py> for BytesArg {
+    type Target = PyBytes;
+    type Output = Bound<'py, PyBytes>;
+    type Error = std::convert::Infallible;
+    fn into_pyobject(self, py: Python<'py>) -> Result<Self::Output, Self::Error> {
+        Ok(PyBytes::new(py, &self.0))
+    }
+}
+
+/// A render failure, with the set-up hint when no OpenGL backend is available.
+fn render_err(py: Python<'_>, task: &str, e: PyErr) -> ActorError {
+    let mut message = python::format_py_err(py, &e);
+    if message.contains("OpenGL") || message.contains("OSMesa") || message.contains("EGL") {
+        message.push_str(
+            "\nheadless rendering needs OSMesa (CPU) or EGL (GPU): run `scripts/setup`, or set MUJOCO_GL",
+        );
+    }
+    ActorError::Python { task: task.into(), message }
+}

@@ -1,0 +1,51 @@
+# One eval-role actor: deterministic evaluation episodes whose returns the learner
+# writes to eval.csv.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: iqrl-evaluator
+spec:
+  replicas: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: iqrl-evaluator
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: iqrl-evaluator
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 1000
+        runAsGroup: 1000
+      containers:
+        - name: evaluator
+          image: iqrl-actor
+          command: ["/opt/iqrl/deploy/bin/actor-start"]
+          envFrom:
+            - configMapRef:
+                name: iqrl-run
+          env:
+            - name: IQRL_ROLE
+              value: eval
+            - name: IQRL_ENVS
+              value: "1"
+            - name: IQRL_LEARNER
+              value: http://iqrl-learner:50051
+            - name: IQRL_TOKEN_FILE
+              value: /etc/iqrl/token/token
+          resources:
+            requests:
+              cpu: "1"
+              memory: 2Gi
+            limits:
+              memory: 4Gi
+          volumeMounts:
+            - name: token
+              mountPath: /etc/iqrl/token
+              readOnly: true
+      volumes:
+        - name: token
+          secret:
+            secretName: iqrl-token
+            defaultMode: 0440

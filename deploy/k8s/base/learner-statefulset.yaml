@@ -1,0 +1,92 @@
+# The learner: one replica on one A100. Its volume holds the run directories (config,
+# eval.csv, train.csv, checkpoints/, tb/, logs/); after a pod restart learner-start finds
+# the run and resumes it from its last checkpoint.
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: iqrl-learner
+spec:
+  replicas: 1
+  serviceName: iqrl-learner
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: iqrl-learner
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: iqrl-learner
+    spec:
+      # Change the GPU model here (GPU feature discovery's label), e.g.
+      # NVIDIA-A100-SXM4-40GB, NVIDIA-H100-80GB-HBM3.
+      nodeSelector:
+        nvidia.com/gpu.product: NVIDIA-A100-SXM4-80GB
+      tolerations:
+        - key: nvidia.com/gpu
+          operator: Exists
+          effect: NoSchedule
+      # SIGTERM first: the learner checkpoints and exits within this time.
+      terminationGracePeriodSeconds: 120
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 1000
+        runAsGroup: 1000
+        fsGroup: 1000
+      containers:
+        - name: learner
+          image: iqrl-learner
+          command: ["/opt/iqrl/deploy/bin/learner-start"]
+          envFrom:
+            - configMapRef:
+                name: iqrl-run
+          env:
+            - name: IQRL_RUN_DIR
+              value: /runs/$(IQRL_RUN_NAME)
+            - name: IQRL_LISTEN
+              value: 0.0.0.0:50051
+            - name: IQRL_TOKEN_FILE
+              value: /etc/iqrl/token/token
+          ports:
+            - name: grpc
+              containerPort: 50051
+          # Ready = the grpc.health.v1 service answers SERVING.
+          readinessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 5
+            failureThreshold: 3
+          startupProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 5
+            failureThreshold: 120
+          livenessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 20
+            failureThreshold: 6
+          resources:
+            requests:
+              cpu: "8"
+              memory: 48Gi
+            limits:
+              memory: 64Gi
+              nvidia.com/gpu: 1
+          volumeMounts:
+            - name: runs
+              mountPath: /runs
+            - name: token
+              mountPath: /etc/iqrl/token
+              readOnly: true
+      volumes:
+        - name: token
+          secret:
+            secretName: iqrl-token
+            defaultMode: 0440
+  volumeClaimTemplates:
+    - metadata:
+        name: runs
+      spec:
+        accessModes: ["ReadWriteOnce"]
+        resources:
+          requests:
+            storage: 100Gi

@@ -1,0 +1,136 @@
+"""Checks the Kubernetes manifests of deploy/k8s/base against the Kubernetes schemas
+(kubernetes-validate, strict: unknown fields are errors) and against each other.
+
+    python deploy/test/k8s_check.py BUILT.yaml BASE_DIR
+
+BUILT.yaml is the kustomize output of BASE_DIR (`kubectl kustomize`), or "-" when no
+kustomize is at hand: then the base's files are checked one by one and the cross-checks
+run on them (names not yet suffixed by the generators).
+Exits non-zero with a message naming the resource and the problem.
+"""
+
+import pathlib
+import sys
+
+import kubernetes_validate
+import yaml
+
+K8S_VERSION = "1.33.0"
+
+
+def fail(msg):
+    print(f"k8s_check: FAIL: {msg}", file=sys.stderr)
+    sys.exit(1)
+
+
+def load_all(paths):
+    docs = []
+    for p in paths:
+        for d in yaml.safe_load_all(pathlib.Path(p).read_text()):
+            if d is not None:
+                docs.append((str(p), d))
+    return docs
+
+
+def validate(docs):
+    for path, d in docs:
+        name = f"{d.get('kind')}/{d.get('metadata', {}).get('name')} ({path})"
+        try:
+            kubernetes_validate.validate(d, K8S_VERSION, strict=True)
+        except kubernetes_validate.ValidationError as e:
+            fail(f"{name} is not a valid Kubernetes {K8S_VERSION} object: {e.message} at {list(e.path)}")
+        print(f"k8s_check: {name} valid for Kubernetes {K8S_VERSION}")
+
+
+def one(docs, kind, name):
+    found = [d for _, d in docs if d["kind"] == kind and d["metadata"]["name"] == name]
+    if len(found) != 1:
+        fail(f"expected one {kind} named {name}, found {len(found)}")
+    return found[0]
+
+
+def env_of(container):
+    return {e["name"]: e.get("value") for e in container.get("env", [])}
+
+
+def cross_check(docs, built):
+    objs = [d for _, d in docs]
+    learner = one(docs, "StatefulSet", "iqrl-learner")
+    service = one(docs, "Service", "iqrl-learner")
+    actors = one(docs, "Deployment", "iqrl-actor")
+    one(docs, "Deployment", "iqrl-evaluator")
+    one(docs, "Namespace", "iqrl")
+
+    spec = learner["spec"]
+    if spec["replicas"] != 1:
+        fail("the learner must have exactly 1 replica")
+    pod = spec["template"]["spec"]
+    (c,) = pod["containers"]
+    if str(c["resources"]["limits"].get("nvidia.com/gpu")) != "1":
+        fail("the learner must request nvidia.com/gpu: 1")
+    if "nvidia.com/gpu.product" not in pod.get("nodeSelector", {}):
+        fail("the learner needs a GPU-model nodeSelector (nvidia.com/gpu.product)")
+    for probe in ("readinessProbe", "startupProbe", "livenessProbe"):
+        g = c.get(probe, {}).get("grpc")
+        if not g or g["port"] != c["ports"][0]["containerPort"]:
+            fail(f"the learner's {probe} must be a grpc probe on its gRPC port")
+    mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
+    claims = [t["metadata"]["name"] for t in spec.get("volumeClaimTemplates", [])]
+    if "runs" not in claims or "IQRL_RUN_DIR" not in env_of(c):
+        fail("the learner needs a persistent volume for its run directories")
+    if not env_of(c)["IQRL_RUN_DIR"].startswith(mounts["runs"] + "/"):
+        fail("IQRL_RUN_DIR must lie on the runs volume")
+
+    # The Service reaches the learner pod on its gRPC port.
+    labels = spec["template"]["metadata"]["labels"]
+    if any(labels.get(k) != v for k, v in service["spec"]["selector"].items()):
+        fail("the learner Service's selector does not match the learner pod's labels")
+    if service["spec"]["ports"][0]["targetPort"] not in ("grpc", c["ports"][0]["containerPort"]):
+        fail("the learner Service does not target the gRPC port")
+    url = f"http://{service['metadata']['name']}:{service['spec']['ports'][0]['port']}"
+    for dep in (actors, one(docs, "Deployment", "iqrl-evaluator")):
+        (ac,) = dep["spec"]["template"]["spec"]["containers"]
+        if env_of(ac).get("IQRL_LEARNER") != url:
+            fail(f"{dep['metadata']['name']} must reach the learner at {url}")
+
+    # Every Secret and ConfigMap a pod uses exists (after kustomize: with its hash suffix).
+    if built:
+        names = {(d["kind"], d["metadata"]["name"]) for d in objs}
+        for d in objs:
+            if d["kind"] not in ("StatefulSet", "Deployment"):
+                continue
+            if d["metadata"].get("namespace") != "iqrl":
+                fail(f"{d['metadata']['name']} is not in namespace iqrl")
+            ps = d["spec"]["template"]["spec"]
+            for v in ps.get("volumes", []):
+                if "secret" in v and ("Secret", v["secret"]["secretName"]) not in names:
+                    fail(f"{d['metadata']['name']} mounts a missing Secret {v['secret']['secretName']}")
+            for ct in ps["containers"]:
+                for ef in ct.get("envFrom", []):
+                    cm = ef["configMapRef"]["name"]
+                    if ("ConfigMap", cm) not in names:
+                        fail(f"{d['metadata']['name']} reads a missing ConfigMap {cm}")
+        secrets = [d for d in objs if d["kind"] == "Secret"]
+        if len(secrets) != 1 or "token" not in secrets[0].get("data", {}):
+            fail("the build must hold one Secret with the key `token`")
+    print("k8s_check: learner, Service, actors and evaluator fit together")
+
+
+def main():
+    built, base = sys.argv[1], pathlib.Path(sys.argv[2])
+    files = sorted(p for p in base.glob("*.yaml") if p.name != "kustomization.yaml")
+    kust = yaml.safe_load((base / "kustomization.yaml").read_text())
+    listed = set(kust["resources"])
+    if listed != {p.name for p in files}:
+        fail(f"kustomization.yaml resources {sorted(listed)} differ from the files {[p.name for p in files]}")
+    validate(load_all(files))
+    if built == "-":
+        cross_check(load_all(files), built=False)
+    else:
+        docs = load_all([built])
+        validate(docs)
+        cross_check(docs, built=True)
+
+
+if __name__ == "__main__":
+    main()

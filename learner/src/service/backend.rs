@@ -1,0 +1,172 @@
+//! [`Backend`]s of the learner thread: [`AgentBackend`] (the iQRL agent and its replay
+//! buffer, what `iqrl learner` runs) and [`ReplayOnly`] (a replay buffer without
+//! learning, what `iqrl bench ingest` measures storing into).
+
+use super::core::Backend;
+use crate::replay::ReplayBuffer;
+
+/// Stores into a real replay buffer and never learns; weights are a fixed blob.
+pub struct ReplayOnly {
+    /// The buffer.
+    pub replay: ReplayBuffer,
+    /// What `acting_weights` returns.
+    pub weights: Vec<u8>,
+}
+
+impl Backend for ReplayOnly {
+    fn begin_episode(&mut self, stream: u64, obs: &[f32]) -> crate::Result<()> {
+        self.replay.begin_episode(stream, obs)
+    }
+
+    fn push(
+        &mut self,
+        stream: u64,
+        action: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        truncated: bool,
+    ) -> crate::Result<()> {
+        self.replay.push(stream, action, reward, next_obs, terminated, truncated)
+    }
+
+    fn update(&mut self) -> crate::Result<Vec<(String, f64)>> {
+        Ok(Vec::new())
+    }
+
+    fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {
+        Ok(self.weights.clone())
+    }
+
+    fn noise_std(&self, _episodes: u64) -> f64 {
+        0.0
+    }
+
+    fn checkpoint(&mut self, _service: &str) -> crate::Result<()> {
+        Ok(())
+    }
+}
+
+/// The iQRL agent and its replay buffer: what `iqrl learner` runs.
+pub struct AgentBackend {
+    agent: crate::agent::Agent,
+    replay: ReplayBuffer,
+    explore: iqrl_common::config::ExploreConfig,
+    random_episodes: u64,
+    run: iqrl_common::rundir::RunDir,
+}
+
+impl AgentBackend {
+    /// A fresh agent and empty replay for `cfg`, or (`resume`) the latest checkpoint of
+    /// `run` with the service state saved beside it.
+    pub fn open(
+        cfg: &iqrl_common::Config,
+        spec: &iqrl_actor::env::EnvSpec,
+        run: &iqrl_common::rundir::RunDir,
+        resume: bool,
+    ) -> crate::Result<(Self, Option<super::core::ServiceState>)> {
+        let device = parse_device(&cfg.system.device)?;
+        if cfg.system.torch_threads > 0 {
+            tch::set_num_threads(cfg.system.torch_threads);
+        }
+        let dims = crate::agent::AgentDims {
+            obs_dim: spec.obs_dim,
+            action_dim: spec.action_dim,
+            action_low: spec.action_low.clone(),
+            action_high: spec.action_high.clone(),
+        };
+        let agent = crate::agent::Agent::new(cfg, &dims, device)?;
+        let replay = ReplayBuffer::new(
+            cfg.td3.buffer_size,
+            spec.obs_dim,
+            spec.action_dim,
+            crate::agent::replay_window(cfg),
+        );
+        let mut me = Self {
+            agent,
+            replay,
+            explore: cfg.explore.clone(),
+            random_episodes: cfg.train.random_episodes as u64,
+            run: run.clone(),
+        };
+        let state = if resume { Some(me.restore()?) } else { None };
+        Ok((me, state))
+    }
+
+    fn restore(&mut self) -> crate::Result<super::core::ServiceState> {
+        let dir = self.run.checkpoints_dir();
+        let Some(path) = crate::checkpoint::latest(&dir)? else {
+            return Err(crate::LearnerError::Checkpoint(format!(
+                "{} holds no checkpoint to resume from",
+                dir.display()
+            )));
+        };
+        let (extra, replay) = crate::checkpoint::load(&path, &mut self.agent)?;
+        if let Some(r) = replay {
+            self.replay = r;
+        }
+        tracing::info!(checkpoint = %path.display(), replay = self.replay.len(), "resumed");
+        serde_json::from_value(extra).map_err(|e| {
+            crate::LearnerError::Checkpoint(format!(
+                "{}: no service counters in this checkpoint ({e}); was it written by `iqrl learner`?",
+                path.display()
+            ))
+        })
+    }
+}
+
+/// `auto`, `cpu`, `cuda`, `cuda:N`.
+pub fn parse_device(s: &str) -> crate::Result<tch::Device> {
+    Ok(match s {
+        "auto" => tch::Device::cuda_if_available(),
+        "cpu" => tch::Device::Cpu,
+        "cuda" => tch::Device::Cuda(0),
+        other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
+            Some(n) => tch::Device::Cuda(n),
+            None => {
+                return Err(crate::LearnerError::Service(format!(
+                    "system.device: `{other}` is not auto, cpu, cuda or cuda:N"
+                )))
+            }
+        },
+    })
+}
+
+impl Backend for AgentBackend {
+    fn begin_episode(&mut self, stream: u64, obs: &[f32]) -> crate::Result<()> {
+        self.replay.begin_episode(stream, obs)
+    }
+
+    fn push(
+        &mut self,
+        stream: u64,
+        action: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        truncated: bool,
+    ) -> crate::Result<()> {
+        self.replay.push(stream, action, reward, next_obs, terminated, truncated)
+    }
+
+    fn update(&mut self) -> crate::Result<Vec<(String, f64)>> {
+        let stats = self.agent.update(&self.replay)?;
+        Ok(stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect())
+    }
+
+    fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {
+        self.agent.acting_weights()
+    }
+
+    fn noise_std(&self, episodes: u64) -> f64 {
+        crate::schedule::exploration_std(&self.explore, episodes.saturating_sub(self.random_episodes))
+    }
+
+    fn checkpoint(&mut self, service: &str) -> crate::Result<()> {
+        let extra: serde_json::Value =
+            serde_json::from_str(service).expect("the service state is JSON");
+        let dir = self.run.checkpoints_dir();
+        crate::checkpoint::save(&dir, &mut self.agent, &extra, Some(&self.replay))?;
+        Ok(())
+    }
+}

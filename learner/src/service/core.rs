@@ -1,0 +1,494 @@
+//! The learner thread: the one owner of the replay buffer and the agent. The gRPC
+//! handlers send it [`Command`]s over a channel and await the reply; it stores chunks
+//! (dropping resends by sequence number), runs updates as the [`RateLimiter`] allows,
+//! publishes weights and counters on a `watch` channel, and checkpoints.
+//!
+//! tch work blocks, so this runs on its own OS thread, never on a tokio worker.
+//!
+//! Partial episodes: the steps of an episode are stored as they arrive. When an actor
+//! dies mid-episode the steps stored so far stay in the replay buffer as ordinary
+//! transitions (the stream just has no end; windows never reach past its last step) and
+//! the episode is not counted as completed. When a stream's continuity is lost (the
+//! learner resumed from a checkpoint older than what an actor had acknowledged, or the
+//! learner restarted) the stream is closed: its further steps are dropped, and counted
+//! as `dropped_transitions`, until that env starts a new episode.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use iqrl_common::proto::{Counters, RegisterReply, TransitionChunk};
+use serde::{Deserialize, Serialize};
+use tokio::sync::{oneshot, watch};
+use tonic::Status;
+
+use crate::rate_limit::{Counts, RateLimiter};
+
+/// The learning side the thread drives: replay buffer plus agent for real runs, a
+/// replay buffer alone for `iqrl bench ingest`.
+pub trait Backend: Send + 'static {
+    /// A new episode of `stream` starts with observation `obs`.
+    fn begin_episode(&mut self, stream: u64, obs: &[f32]) -> crate::Result<()>;
+    /// One transition of `stream`.
+    fn push(
+        &mut self,
+        stream: u64,
+        action: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        truncated: bool,
+    ) -> crate::Result<()>;
+    /// One update of the agent; statistics to log as `(name, value)`.
+    fn update(&mut self) -> crate::Result<Vec<(String, f64)>>;
+    /// Encoder and actor as safetensors.
+    fn acting_weights(&mut self) -> crate::Result<Vec<u8>>;
+    /// Exploration noise std for a given number of completed training episodes.
+    fn noise_std(&self, episodes: u64) -> f64;
+    /// Writes a checkpoint holding the backend's state and `service` (the service's
+    /// counters, as JSON), atomically.
+    fn checkpoint(&mut self, service: &str) -> crate::Result<()>;
+}
+
+/// Everything of the service that a checkpoint must hold to resume.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct ServiceState {
+    /// Env steps stored.
+    pub env_steps: u64,
+    /// Agent steps (transitions) stored.
+    pub agent_steps: u64,
+    /// Completed training episodes.
+    pub episodes: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Last published weights version.
+    pub weights_version: u64,
+    /// Env steps stored when that version was made.
+    pub version_env_step: u64,
+    /// Transitions dropped because their stream had lost continuity.
+    pub dropped_transitions: u64,
+    /// Chunks received again after a reconnect and dropped as already stored.
+    pub duplicate_chunks: u64,
+    /// The next actor id to hand out.
+    pub next_actor_id: u64,
+    /// Per actor: the next sequence number to store, transitions stored, the newest
+    /// weights version its chunks were acted with.
+    pub actors: BTreeMap<u64, ActorRecord>,
+}
+
+/// What the learner remembers of one actor.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct ActorRecord {
+    /// Train or eval.
+    pub eval: bool,
+    /// Environments it steps.
+    pub num_envs: u32,
+    /// Next sequence number to store.
+    pub next_seq: u64,
+    /// Transitions stored from it.
+    pub stored: u64,
+    /// Newest weights version it acted with.
+    pub acted_version: u64,
+}
+
+/// What the thread publishes: the newest weights and the counters.
+#[derive(Debug, Clone, Default)]
+pub struct Published {
+    /// Weights version (1 = the initial networks).
+    pub version: u64,
+    /// Safetensors of encoder and actor.
+    pub weights: bytes::Bytes,
+    /// Env steps stored when `version` was made.
+    pub version_env_step: u64,
+    /// The counters now.
+    pub counters: Counters,
+    /// The budget is spent and every owed update done: these are the final weights.
+    pub is_final: bool,
+}
+
+/// A request to the thread.
+#[derive(Debug)]
+pub enum Command {
+    /// Register a new actor or re-register a known one.
+    Register {
+        /// Train or eval role.
+        eval: bool,
+        /// Environments it steps.
+        num_envs: u32,
+        /// 0: new; otherwise the id it had.
+        actor_id: u64,
+        /// Its lowest unacknowledged sequence number.
+        next_seq: u64,
+        /// Answer.
+        reply: oneshot::Sender<Result<RegisterReply, Status>>,
+    },
+    /// Store a validated chunk (or drop it as a resend) and acknowledge.
+    Insert {
+        /// The chunk.
+        chunk: TransitionChunk,
+        /// Answer: the acknowledged sequence number and counters, or `None` when the
+        /// budget is spent and the chunk was not stored.
+        reply: oneshot::Sender<Result<Option<(u64, Counters)>, Status>>,
+    },
+    /// Write a checkpoint now and stop.
+    Shutdown,
+}
+
+/// Fixed settings of the thread.
+#[derive(Debug, Clone)]
+pub struct CoreSettings {
+    /// Rate limiter.
+    pub limiter: RateLimiter,
+    /// Env steps per agent step.
+    pub action_repeat: u32,
+    /// Stop storing once this many env steps are stored.
+    pub env_step_budget: u64,
+    /// Publish new weights every this many updates.
+    pub publish_every_updates: u64,
+    /// Checkpoint every this many training episodes (0: only at the end).
+    pub checkpoint_every_episodes: u64,
+    /// Log training statistics every this many updates.
+    pub log_every_updates: u64,
+    /// Filled into registration replies.
+    pub register_template: RegisterReply,
+    /// Where `status.json` goes (updated every second or so), if anywhere.
+    pub status_path: Option<std::path::PathBuf>,
+}
+
+/// Called with `(env_step, stats)` every `log_every_updates` updates.
+pub type TrainLog = Box<dyn FnMut(u64, &[(String, f64)]) + Send>;
+
+/// The learner thread's state.
+pub struct Core<B: Backend> {
+    backend: B,
+    s: CoreSettings,
+    st: ServiceState,
+    /// Streams (actor id, env index) whose episode is open.
+    open: HashMap<(u64, u32), bool>,
+    held: VecDeque<(TransitionChunk, oneshot::Sender<Result<Option<(u64, Counters)>, Status>>)>,
+    publish: watch::Sender<Published>,
+    train_log: Option<TrainLog>,
+    last_status: Instant,
+    last_ckpt_episodes: u64,
+}
+
+impl<B: Backend> Core<B> {
+    /// A thread state from a backend and, when resuming, the saved service state.
+    pub fn new(
+        backend: B,
+        s: CoreSettings,
+        resumed: Option<ServiceState>,
+        publish: watch::Sender<Published>,
+        train_log: Option<TrainLog>,
+    ) -> Self {
+        let st = resumed.unwrap_or(ServiceState { next_actor_id: 1, ..Default::default() });
+        let last_ckpt_episodes = st.episodes;
+        Self {
+            backend,
+            s,
+            st,
+            open: HashMap::new(),
+            held: VecDeque::new(),
+            publish,
+            train_log,
+            last_status: Instant::now() - Duration::from_secs(10),
+            last_ckpt_episodes,
+        }
+    }
+
+    /// The service state (for tests and the final status).
+    pub fn state(&self) -> &ServiceState {
+        &self.st
+    }
+
+    fn counts(&self) -> Counts {
+        Counts {
+            agent_steps: self.st.agent_steps,
+            episodes: self.st.episodes,
+            updates: self.st.updates,
+        }
+    }
+
+    fn done(&self) -> bool {
+        self.st.env_steps >= self.s.env_step_budget
+    }
+
+    /// The counters as sent to actors.
+    pub fn counters(&self) -> Counters {
+        let c = self.counts();
+        Counters {
+            env_steps: self.st.env_steps,
+            agent_steps: self.st.agent_steps,
+            episodes: self.st.episodes,
+            updates: self.st.updates,
+            learning_started: self.s.limiter.learning_started(&c),
+            done: self.done(),
+            noise_std: self.backend.noise_std(self.st.episodes),
+        }
+    }
+
+    /// Runs until [`Command::Shutdown`] or until every sender is gone; writes a final
+    /// checkpoint either way.
+    pub fn run(mut self, rx: mpsc::Receiver<Command>) -> crate::Result<ServiceState> {
+        let mut was_done = false;
+        // The initial (or, resumed, the restored) networks, under a new version.
+        self.publish_weights()?;
+        loop {
+            // 1. Take every waiting command; inserts queue behind the limiter.
+            let owed = self.s.limiter.owed(&self.counts());
+            let wait = owed == 0 && (self.held.is_empty() || self.done());
+            let first = if wait {
+                match rx.recv_timeout(Duration::from_millis(200)) {
+                    Ok(c) => Some(c),
+                    Err(mpsc::RecvTimeoutError::Timeout) => None,
+                    Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                }
+            } else {
+                match rx.try_recv() {
+                    Ok(c) => Some(c),
+                    Err(mpsc::TryRecvError::Empty) => None,
+                    Err(mpsc::TryRecvError::Disconnected) => break,
+                }
+            };
+            let mut stop = false;
+            let mut cmds: Vec<Command> = first.into_iter().collect();
+            while let Ok(c) = rx.try_recv() {
+                cmds.push(c);
+            }
+            for c in cmds {
+                match c {
+                    Command::Register { eval, num_envs, actor_id, next_seq, reply } => {
+                        let r = self.register(eval, num_envs, actor_id, next_seq);
+                        let _ = reply.send(r);
+                    }
+                    Command::Insert { chunk, reply } => self.held.push_back((chunk, reply)),
+                    Command::Shutdown => stop = true,
+                }
+            }
+            if stop {
+                break;
+            }
+            // 2. Store what the limiter allows.
+            while !self.held.is_empty()
+                && (self.s.limiter.may_insert(&self.counts()) || self.done())
+            {
+                let (chunk, reply) = self.held.pop_front().expect("not empty");
+                let r = self.insert(chunk);
+                let _ = reply.send(r);
+            }
+            // 3. One owed update.
+            if self.s.limiter.owed(&self.counts()) > 0 {
+                let stats = self.backend.update()?;
+                self.st.updates += 1;
+                if self.s.log_every_updates > 0 && self.st.updates % self.s.log_every_updates == 0
+                {
+                    if let Some(log) = self.train_log.as_mut() {
+                        log(self.st.env_steps, &stats);
+                    }
+                }
+                if self.st.updates % self.s.publish_every_updates.max(1) == 0 {
+                    self.publish_weights()?;
+                }
+            }
+            let done = self.done() && self.s.limiter.owed(&self.counts()) == 0;
+            if done && !was_done {
+                was_done = true;
+                tracing::info!(env_steps = self.st.env_steps, updates = self.st.updates, "budget spent");
+                self.publish_weights()?;
+                self.checkpoint()?;
+            }
+            self.maybe_status();
+        }
+        // Refuse whatever still waits: those chunks were never acknowledged.
+        for (_, reply) in self.held.drain(..) {
+            let _ = reply.send(Err(Status::unavailable("the learner is shutting down")));
+        }
+        self.checkpoint()?;
+        self.write_status();
+        Ok(self.st)
+    }
+
+    fn register(
+        &mut self,
+        eval: bool,
+        num_envs: u32,
+        actor_id: u64,
+        next_seq: u64,
+    ) -> Result<RegisterReply, Status> {
+        let id = if actor_id == 0 {
+            let id = self.st.next_actor_id;
+            self.st.next_actor_id += 1;
+            id
+        } else {
+            // A reconnect, possibly to a learner resumed from a checkpoint that never
+            // saw this id; ids above the counter are reserved so they are not reused.
+            self.st.next_actor_id = self.st.next_actor_id.max(actor_id + 1);
+            actor_id
+        };
+        let rec = self.st.actors.entry(id).or_default();
+        if rec.num_envs != 0 && rec.num_envs != num_envs {
+            return Err(Status::invalid_argument(format!(
+                "num_envs: actor {id} registered {} envs before, now {num_envs}",
+                rec.num_envs
+            )));
+        }
+        rec.eval = eval;
+        rec.num_envs = num_envs;
+        if next_seq > rec.next_seq {
+            // The actor holds nothing below `next_seq` any more, but this learner never
+            // stored those chunks (it resumed from an older checkpoint): they are lost.
+            tracing::warn!(
+                actor = id,
+                lost_chunks = next_seq - rec.next_seq,
+                "chunks acknowledged before the learner restarted were not in its checkpoint"
+            );
+            rec.next_seq = next_seq;
+            for e in 0..num_envs {
+                self.open.insert((id, e), false);
+            }
+        }
+        let mut reply = self.s.register_template.clone();
+        reply.actor_id = id;
+        reply.next_seq = rec.next_seq;
+        reply.env_seeds = (0..num_envs as u64)
+            .map(|e| iqrl_actor::env::env_seed(reply.run_seed, id, e))
+            .collect();
+        tracing::info!(actor = id, eval, num_envs, next_seq = reply.next_seq, "actor registered");
+        Ok(reply)
+    }
+
+    fn insert(&mut self, chunk: TransitionChunk) -> Result<Option<(u64, Counters)>, Status> {
+        let id = chunk.actor_id;
+        let Some(rec) = self.st.actors.get(&id) else {
+            return Err(Status::failed_precondition(format!(
+                "actor_id: {id} is not registered with this learner; call Register first"
+            )));
+        };
+        if rec.eval {
+            return Err(Status::failed_precondition(format!(
+                "actor_id: {id} registered in the eval role, which sends no transitions"
+            )));
+        }
+        if let Some(s) = chunk.segments.iter().find(|s| s.env_index >= rec.num_envs) {
+            return Err(Status::invalid_argument(format!(
+                "env_index: {} but actor {id} registered {} envs",
+                s.env_index, rec.num_envs
+            )));
+        }
+        if chunk.seq < rec.next_seq {
+            self.st.duplicate_chunks += 1;
+            return Ok(Some((rec.next_seq - 1, self.counters())));
+        }
+        if chunk.seq > rec.next_seq {
+            return Err(Status::failed_precondition(format!(
+                "seq: expected {} from actor {id}, got {}; chunks must be sent in order",
+                rec.next_seq, chunk.seq
+            )));
+        }
+        if self.done() {
+            return Ok(None);
+        }
+        let mut stored = 0u64;
+        let mut episodes = 0u64;
+        for s in &chunk.segments {
+            let key = (id, s.env_index);
+            let stream = (id << 16) | s.env_index as u64;
+            if !s.reset_obs.is_empty() {
+                self.backend.begin_episode(stream, &s.reset_obs).map_err(internal)?;
+                self.open.insert(key, true);
+            }
+            let (od, ad) = (
+                s.next_obs.len() / s.rewards.len().max(1),
+                s.actions.len() / s.rewards.len().max(1),
+            );
+            for j in 0..s.rewards.len() {
+                if !self.open.get(&key).copied().unwrap_or(false) {
+                    self.st.dropped_transitions += 1;
+                    continue;
+                }
+                let (t, u) = (s.terminated[j], s.truncated[j]);
+                self.backend.push(
+                    stream,
+                    &s.actions[j * ad..(j + 1) * ad],
+                    s.rewards[j],
+                    &s.next_obs[j * od..(j + 1) * od],
+                    t,
+                    u,
+                ).map_err(internal)?;
+                stored += 1;
+                if t || u {
+                    self.open.insert(key, false);
+                    episodes += 1;
+                }
+            }
+        }
+        let rec = self.st.actors.get_mut(&id).expect("checked above");
+        rec.next_seq += 1;
+        rec.stored += stored;
+        rec.acted_version = rec.acted_version.max(chunk.weights_version);
+        self.st.agent_steps += stored;
+        self.st.env_steps += stored * self.s.action_repeat as u64;
+        self.st.episodes += episodes;
+        let acked = chunk.seq;
+        if episodes > 0 {
+            let c = self.counters();
+            self.publish.send_modify(|p| p.counters = c);
+            let every = self.s.checkpoint_every_episodes;
+            if every > 0 && self.st.episodes >= self.last_ckpt_episodes + every {
+                self.checkpoint().map_err(|e| Status::internal(format!("checkpoint: {e}")))?;
+            }
+        }
+        Ok(Some((acked, self.counters())))
+    }
+
+    fn publish_weights(&mut self) -> crate::Result<()> {
+        let w = self.backend.acting_weights()?;
+        self.st.weights_version += 1;
+        self.st.version_env_step = self.st.env_steps;
+        let p = Published {
+            version: self.st.weights_version,
+            weights: bytes::Bytes::from(w),
+            version_env_step: self.st.env_steps,
+            counters: self.counters(),
+            is_final: self.done() && self.s.limiter.owed(&self.counts()) == 0,
+        };
+        self.publish.send_replace(p);
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> crate::Result<()> {
+        let json = serde_json::to_string(&self.st).expect("service state serialises");
+        self.backend.checkpoint(&json)?;
+        self.last_ckpt_episodes = self.st.episodes;
+        tracing::info!(episodes = self.st.episodes, env_steps = self.st.env_steps, "checkpoint written");
+        Ok(())
+    }
+
+    fn maybe_status(&mut self) {
+        if self.last_status.elapsed() >= Duration::from_secs(1) {
+            self.write_status();
+        }
+    }
+
+    fn write_status(&mut self) {
+        self.last_status = Instant::now();
+        let Some(path) = &self.s.status_path else { return };
+        let c = self.counters();
+        let v = serde_json::json!({
+            "state": &self.st,
+            "learning_started": c.learning_started,
+            "done": c.done,
+            "noise_std": c.noise_std,
+        });
+        // Written whole then renamed, so readers never see half a file.
+        let tmp = path.with_extension("json.tmp");
+        if std::fs::write(&tmp, v.to_string()).and_then(|_| std::fs::rename(&tmp, path)).is_err()
+        {
+            tracing::warn!(path = %path.display(), "cannot write status file");
+        }
+    }
+}
+
+fn internal(e: crate::LearnerError) -> Status {
+    Status::internal(format!("storing the chunk: {e}"))
+}

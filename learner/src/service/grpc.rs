@@ -1,0 +1,220 @@
+//! The `iqrl.v1.Learner` service: a plain struct holding the channel to the learner
+//! thread and the published weights, implementing the generated trait. Each handler
+//! validates what it can on its own (dims, finiteness, bounds) and then asks the
+//! learner thread, which alone owns the replay buffer and the counters.
+
+use std::pin::Pin;
+use std::sync::{mpsc, Arc};
+
+use futures::Stream;
+use iqrl_common::proto::learner_server::Learner;
+use iqrl_common::proto::{
+    Ack, EvalReply, EvalReport, HelloReply, HelloRequest, RegisterReply, RegisterRequest, Role, TransitionChunk,
+    WeightsRequest, WeightsUpdate,
+};
+use tokio::sync::{oneshot, watch};
+use tonic::{Request, Response, Status, Streaming};
+
+use super::core::{Command, Published};
+use super::validate::{self, TaskShape};
+
+/// Writes one evaluation row: `(env_step, columns)`.
+pub type EvalSink = Arc<dyn Fn(u64, &[(&str, f64)]) + Send + Sync>;
+
+/// The service state the handlers share.
+#[derive(Clone)]
+pub struct LearnerService {
+    cmd: mpsc::Sender<Command>,
+    published: watch::Receiver<Published>,
+    shape: Arc<TaskShape>,
+    eval_sink: EvalSink,
+    /// Envs per registered actor id, for validating chunks without the thread.
+    envs: Arc<std::sync::Mutex<std::collections::HashMap<u64, usize>>>,
+}
+
+impl LearnerService {
+    /// A service in front of a learner thread.
+    pub fn new(
+        cmd: mpsc::Sender<Command>,
+        published: watch::Receiver<Published>,
+        shape: TaskShape,
+        eval_sink: EvalSink,
+    ) -> Self {
+        Self { cmd, published, shape: Arc::new(shape), eval_sink, envs: Default::default() }
+    }
+
+    async fn ask<T>(&self, make: impl FnOnce(oneshot::Sender<T>) -> Command) -> Result<T, Status> {
+        let (tx, rx) = oneshot::channel();
+        self.cmd.send(make(tx)).map_err(|_| Status::unavailable("the learner is shutting down"))?;
+        rx.await.map_err(|_| Status::unavailable("the learner is shutting down"))
+    }
+}
+
+fn to_update(p: &Published, with_weights: bool) -> WeightsUpdate {
+    WeightsUpdate {
+        version: p.version,
+        safetensors: if with_weights { p.weights.clone() } else { Default::default() },
+        counters: Some(p.counters),
+        version_env_step: p.version_env_step,
+        is_final: p.is_final,
+    }
+}
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn hello(&self, _request: Request<HelloRequest>) -> Result<Response<HelloReply>, Status> {
+        Ok(Response::new(HelloReply {
+            protocol_version: iqrl_common::proto::PROTOCOL_VERSION,
+            task: self.shape.task.clone(),
+            action_repeat: self.shape.action_repeat,
+        }))
+    }
+
+    async fn register(
+        &self,
+        request: Request<RegisterRequest>,
+    ) -> Result<Response<RegisterReply>, Status> {
+        let req = request.into_inner();
+        validate::registration(&req, &self.shape)?;
+        let eval = req.role == Role::Eval as i32;
+        let reply = self
+            .ask(|reply| Command::Register {
+                eval,
+                num_envs: req.num_envs,
+                actor_id: req.actor_id,
+                next_seq: req.next_seq,
+                reply,
+            })
+            .await??;
+        self.envs.lock().expect("not poisoned").insert(reply.actor_id, req.num_envs as usize);
+        Ok(Response::new(reply))
+    }
+
+    type IngestStream = BoxStream<Ack>;
+
+    async fn ingest(
+        &self,
+        request: Request<Streaming<TransitionChunk>>,
+    ) -> Result<Response<Self::IngestStream>, Status> {
+        let mut inbound = request.into_inner();
+        let this = self.clone();
+        let (tx, rx) = tokio::sync::mpsc::channel::<Result<Ack, Status>>(16);
+        tokio::spawn(async move {
+            loop {
+                let chunk = match inbound.message().await {
+                    Ok(Some(c)) => c,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::debug!(error = %e, "ingest stream ended");
+                        break;
+                    }
+                };
+                let envs = this.envs.lock().expect("not poisoned").get(&chunk.actor_id).copied();
+                let checked = match envs {
+                    None => Err(Status::failed_precondition(format!(
+                        "actor_id: {} is not registered with this learner; call Register first",
+                        chunk.actor_id
+                    ))),
+                    Some(n) => validate::chunk(&chunk, &this.shape, n),
+                };
+                let answer = match checked {
+                    Err(s) => Err(s),
+                    Ok(()) => match this.ask(|reply| Command::Insert { chunk, reply }).await {
+                        Ok(r) => r,
+                        Err(s) => Err(s),
+                    },
+                };
+                match answer {
+                    Ok(Some((acked_seq, counters))) => {
+                        let ack = Ack { acked_seq, counters: Some(counters) };
+                        if tx.send(Ok(ack)).await.is_err() {
+                            break;
+                        }
+                    }
+                    // The budget is spent: the chunk is not stored and not acknowledged.
+                    Ok(None) => break,
+                    Err(s) => {
+                        tracing::warn!(code = ?s.code(), message = s.message(), "chunk refused");
+                        let _ = tx.send(Err(s)).await;
+                        break;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    type WeightsStream = BoxStream<WeightsUpdate>;
+
+    async fn weights(
+        &self,
+        _request: Request<WeightsRequest>,
+    ) -> Result<Response<Self::WeightsStream>, Status> {
+        let mut rx = self.published.clone();
+        let stream = async_stream_from(move |tx| async move {
+            let mut sent_version = 0;
+            loop {
+                let update = {
+                    let p = rx.borrow_and_update();
+                    let fresh = p.version != sent_version;
+                    sent_version = p.version;
+                    to_update(&p, fresh)
+                };
+                if tx.send(Ok(update)).await.is_err() {
+                    return;
+                }
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    async fn report_eval(
+        &self,
+        request: Request<EvalReport>,
+    ) -> Result<Response<EvalReply>, Status> {
+        let r = request.into_inner();
+        if r.returns.is_empty() {
+            return Err(Status::invalid_argument("returns: empty; send at least one episode"));
+        }
+        if let Some(j) = r.returns.iter().position(|x| !x.is_finite()) {
+            return Err(Status::invalid_argument(format!("returns[{j}]: not a finite number")));
+        }
+        let n = r.returns.len() as f64;
+        let mean = r.returns.iter().sum::<f64>() / n;
+        let std = (r.returns.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        tracing::info!(
+            env_step = r.version_env_step,
+            version = r.weights_version,
+            return_mean = mean,
+            "evaluation"
+        );
+        let sink = self.eval_sink.clone();
+        let cols = [
+            ("episode", r.episodes as f64),
+            ("return_mean", mean),
+            ("return_std", std),
+            ("weights_version", r.weights_version as f64),
+        ];
+        tokio::task::spawn_blocking(move || sink(r.version_env_step, &cols))
+            .await
+            .map_err(|e| Status::internal(format!("eval log: {e}")))?;
+        Ok(Response::new(EvalReply {}))
+    }
+}
+
+/// A stream fed by a task that gets the sending half of a small channel.
+fn async_stream_from<T, F, Fut>(f: F) -> BoxStream<T>
+where
+    T: Send + 'static,
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<T, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    tokio::spawn(f(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}

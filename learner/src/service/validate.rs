@@ -1,0 +1,212 @@
+//! Checks of what actors send, before anything is stored: a chunk is taken whole or
+//! refused whole, and the refusal names the field (`segments[2].actions[7]`).
+
+use iqrl_common::proto::{RegisterRequest, TransitionChunk, PROTOCOL_VERSION};
+use tonic::Status;
+
+/// What the learner's task looks like; chunks and registrations are checked against it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskShape {
+    /// Task as `domain-task`.
+    pub task: String,
+    /// Flattened observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub action_dim: usize,
+    /// Lower action bounds.
+    pub action_low: Vec<f32>,
+    /// Upper action bounds.
+    pub action_high: Vec<f32>,
+    /// Env steps per agent step.
+    pub action_repeat: u32,
+}
+
+/// Refuses a registration that does not match the learner: an unknown protocol version
+/// or another task is FAILED_PRECONDITION (the actor must be changed), wrong sizes are
+/// INVALID_ARGUMENT.
+pub fn registration(req: &RegisterRequest, shape: &TaskShape) -> Result<(), Status> {
+    if req.protocol_version != PROTOCOL_VERSION {
+        return Err(Status::failed_precondition(format!(
+            "protocol_version: the learner speaks {PROTOCOL_VERSION}, the actor sent {}; \
+             run an actor built from the same iqrl version",
+            req.protocol_version
+        )));
+    }
+    let same_task = iqrl_common::tasks::find(&req.task)
+        .ok()
+        .zip(iqrl_common::tasks::find(&shape.task).ok())
+        .is_some_and(|(a, b)| a.name == b.name);
+    if !same_task {
+        return Err(Status::failed_precondition(format!(
+            "task: the learner trains `{}`, the actor runs `{}`",
+            shape.task, req.task
+        )));
+    }
+    if req.action_repeat != shape.action_repeat {
+        return Err(Status::failed_precondition(format!(
+            "action_repeat: the learner uses {}, the actor {}",
+            shape.action_repeat, req.action_repeat
+        )));
+    }
+    for (field, got, want) in [
+        ("obs_dim", req.obs_dim as usize, shape.obs_dim),
+        ("action_dim", req.action_dim as usize, shape.action_dim),
+    ] {
+        if got != want {
+            return Err(Status::invalid_argument(format!(
+                "{field}: the learner's task `{}` has {want}, the actor sent {got}",
+                shape.task
+            )));
+        }
+    }
+    if req.num_envs == 0 {
+        return Err(Status::invalid_argument("num_envs: must be at least 1"));
+    }
+    Ok(())
+}
+
+/// Checks every number of a chunk: lengths, finiteness, action bounds, and that an
+/// episode end is the last step of its segment. `num_envs` bounds `env_index`.
+pub fn chunk(c: &TransitionChunk, shape: &TaskShape, num_envs: usize) -> Result<(), Status> {
+    let bad = |msg: String| Err(Status::invalid_argument(msg));
+    let (od, ad) = (shape.obs_dim, shape.action_dim);
+    for (i, s) in c.segments.iter().enumerate() {
+        let at = |field: &str| format!("segments[{i}].{field}");
+        if s.env_index as usize >= num_envs {
+            return bad(format!(
+                "{}: {} but the actor registered {num_envs} envs",
+                at("env_index"),
+                s.env_index
+            ));
+        }
+        if !s.reset_obs.is_empty() && s.reset_obs.len() != od {
+            return bad(format!(
+                "{}: length {} but the task's obs_dim is {od}",
+                at("reset_obs"),
+                s.reset_obs.len()
+            ));
+        }
+        let n = s.rewards.len();
+        for (field, len, want) in [
+            ("actions", s.actions.len(), n * ad),
+            ("next_obs", s.next_obs.len(), n * od),
+            ("terminated", s.terminated.len(), n),
+            ("truncated", s.truncated.len(), n),
+        ] {
+            if len != want {
+                return bad(format!(
+                    "{}: length {len} but {n} steps need {want} (obs_dim {od}, action_dim {ad})",
+                    at(field)
+                ));
+            }
+        }
+        for (field, xs) in [
+            ("reset_obs", &s.reset_obs),
+            ("actions", &s.actions),
+            ("rewards", &s.rewards),
+            ("next_obs", &s.next_obs),
+        ] {
+            if let Some(j) = xs.iter().position(|x| !x.is_finite()) {
+                return bad(format!("{}[{j}]: {} is not a finite number", at(field), xs[j]));
+            }
+        }
+        for (j, &a) in s.actions.iter().enumerate() {
+            let k = j % ad;
+            let (lo, hi) = (shape.action_low[k], shape.action_high[k]);
+            if a < lo || a > hi {
+                return bad(format!(
+                    "{}[{j}]: {a} is outside the bounds [{lo}, {hi}] of action dimension {k}",
+                    at("actions")
+                ));
+            }
+        }
+        if let Some(j) = (0..n.saturating_sub(1)).find(|&j| s.terminated[j] || s.truncated[j]) {
+            return bad(format!(
+                "{}[{j}]: the episode ends before the segment's last step; \
+                 start the next episode in a new segment with reset_obs",
+                at("terminated")
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use iqrl_common::proto::EnvSegment;
+
+    fn shape() -> TaskShape {
+        TaskShape {
+            task: "cartpole-balance".into(),
+            obs_dim: 2,
+            action_dim: 1,
+            action_low: vec![-1.0],
+            action_high: vec![1.0],
+            action_repeat: 2,
+        }
+    }
+
+    fn good() -> TransitionChunk {
+        TransitionChunk {
+            actor_id: 1,
+            seq: 0,
+            weights_version: 0,
+            segments: vec![EnvSegment {
+                env_index: 0,
+                reset_obs: vec![0.0, 1.0],
+                actions: vec![0.5, -1.0],
+                rewards: vec![1.0, 0.0],
+                next_obs: vec![0.0; 4],
+                terminated: vec![false, false],
+                truncated: vec![false, true],
+            }],
+        }
+    }
+
+    #[test]
+    fn good_chunk_passes() {
+        chunk(&good(), &shape(), 1).unwrap();
+    }
+
+    #[test]
+    fn each_fault_names_its_field() {
+        let cases: Vec<(Box<dyn Fn(&mut EnvSegment)>, &str)> = vec![
+            (Box::new(|s| s.next_obs.push(0.0)), "segments[0].next_obs"),
+            (Box::new(|s| s.reset_obs = vec![0.0; 3]), "segments[0].reset_obs"),
+            (Box::new(|s| s.rewards[1] = f32::NAN), "segments[0].rewards[1]"),
+            (Box::new(|s| s.next_obs[2] = f32::INFINITY), "segments[0].next_obs[2]"),
+            (Box::new(|s| s.actions[0] = 1.5), "segments[0].actions[0]"),
+            (Box::new(|s| s.env_index = 3), "segments[0].env_index"),
+            (Box::new(|s| s.terminated[0] = true), "segments[0].terminated[0]"),
+        ];
+        for (break_it, field) in cases {
+            let mut c = good();
+            break_it(&mut c.segments[0]);
+            let e = chunk(&c, &shape(), 1).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().starts_with(field), "{field}: {}", e.message());
+        }
+    }
+
+    #[test]
+    fn registration_codes() {
+        let ok = RegisterRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: "cartpole-balance".into(),
+            obs_dim: 2,
+            action_dim: 1,
+            action_repeat: 2,
+            num_envs: 1,
+            ..Default::default()
+        };
+        registration(&ok, &shape()).unwrap();
+        let e = registration(&RegisterRequest { protocol_version: 9, ..ok.clone() }, &shape());
+        assert_eq!(e.unwrap_err().code(), tonic::Code::FailedPrecondition);
+        let e = registration(&RegisterRequest { obs_dim: 5, ..ok.clone() }, &shape()).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with("obs_dim"), "{}", e.message());
+        let e = registration(&RegisterRequest { task: "walker-walk".into(), ..ok }, &shape());
+        assert_eq!(e.unwrap_err().code(), tonic::Code::FailedPrecondition);
+    }
+}

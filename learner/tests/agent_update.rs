@@ -1,0 +1,251 @@
+//! The update step: optimised path equals the straightforward reference (losses to
+//! 1e-5), EMA moves the momentum encoder by exactly tau, the actor updates every second
+//! step, the consistency loss ignores what follows an episode's end, the latent has
+//! full rank at initialisation with FSQ, and the agent's weights round-trip a checkpoint.
+
+use iqrl_common::config::{Config, LossSign};
+use iqrl_learner::agent::{polyak, replay_window, Agent, AgentDims};
+use iqrl_learner::diagnostics::latent_diagnostics;
+use iqrl_learner::replay::{Batch, ReplayBuffer};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{nn, Device, Kind, Tensor};
+
+fn small_cfg() -> Config {
+    let mut c = Config::default();
+    c.encoder.latent_dim = 32;
+    c.encoder.mlp_dims = vec![64];
+    c.encoder.dynamics_mlp_dims = vec![64, 64];
+    c.td3.mlp_dims = vec![64, 64];
+    c.td3.batch_size = 32;
+    c
+}
+
+fn dims() -> AgentDims {
+    AgentDims { obs_dim: 7, action_dim: 3, action_low: vec![-1.0, -2.0, 0.0], action_high: vec![1.0, 2.0, 1.0] }
+}
+
+/// A replay with a few synthetic episodes of 50 steps (some ending early by termination).
+fn replay(cfg: &Config) -> ReplayBuffer {
+    let d = dims();
+    let mut r = ReplayBuffer::new(10_000, d.obs_dim, d.action_dim, replay_window(cfg));
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for ep in 0..6u64 {
+        let mut o: Vec<f32> = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        r.begin_episode(ep % 2, &o).unwrap();
+        let len = if ep == 3 { 20 } else { 50 };
+        for t in 0..len {
+            let a: Vec<f32> = (0..d.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            o = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let end = t + 1 == len;
+            r.push(ep % 2, &a, rng.random_range(0.0..1.0), &o, end && ep == 3, end && ep != 3).unwrap();
+        }
+    }
+    r
+}
+
+fn values(stats: &iqrl_learner::agent::UpdateStats) -> Vec<(&'static str, f64)> {
+    stats.values()
+}
+
+fn same_updates(cfg: &Config) {
+    let r = replay(cfg);
+    let mut fast = Agent::new(cfg, &dims(), Device::Cpu).unwrap();
+    let mut slow = Agent::new(cfg, &dims(), Device::Cpu).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for step in 0..4 {
+        let host = r.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng).unwrap();
+        let batch = host.to_device(Device::Cpu, 7, 3);
+        tch::manual_seed(100 + step);
+        let a = values(&fast.update_on(&batch));
+        tch::manual_seed(100 + step);
+        let b = values(&slow.update_reference_on(&batch));
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            if x.is_nan() && y.is_nan() {
+                continue;
+            }
+            let tol = 1e-5 * (1.0 + x.abs().max(y.abs()));
+            assert!((x - y).abs() <= tol, "update {step}: {name} optimised {x} vs reference {y}");
+        }
+    }
+}
+
+#[test]
+fn optimised_update_equals_reference_paper_config() {
+    same_updates(&small_cfg());
+}
+
+#[test]
+fn optimised_update_equals_reference_ablations() {
+    let mut c = small_cfg();
+    c.td3.n_step = 3;
+    c.td3.num_critics = 3;
+    c.encoder.loss_sign = LossSign::AsPrinted;
+    c.encoder.reward_head = true;
+    c.encoder.projection_head = true;
+    same_updates(&c);
+    let mut c = small_cfg();
+    c.encoder.quantize = false;
+    c.encoder.fsq_levels = vec![8, 6, 5];
+    same_updates(&c);
+    let mut c = small_cfg();
+    c.encoder.enabled = false;
+    same_updates(&c);
+}
+
+fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn store<'a>(a: &'a Agent, role: &str) -> &'a nn::VarStore {
+    a.stores().into_iter().find(|(r, _)| *r == role).unwrap().1
+}
+
+#[test]
+fn polyak_moves_target_by_exactly_tau() {
+    let online = nn::VarStore::new(Device::Cpu);
+    let target = nn::VarStore::new(Device::Cpu);
+    let o = online.root().randn_standard("w", &[5]);
+    let t = target.root().randn_standard("w", &[5]);
+    let before = t.copy();
+    polyak(&target, &online, 0.25);
+    let want = &before + (&o - &before) * 0.25;
+    assert!(f64::try_from((t - want).abs().max()).unwrap() < 1e-7);
+}
+
+#[test]
+fn momentum_encoder_moves_by_tau_each_update() {
+    let cfg = small_cfg();
+    let r = replay(&cfg);
+    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let tau = cfg.encoder.tau;
+    for _ in 0..2 {
+        let target_before = snapshot(store(&a, "encoder_target"));
+        a.update(&r).unwrap();
+        let online_after = store(&a, "rep").variables();
+        let target_after = store(&a, "encoder_target").variables();
+        let mut moved = false;
+        for (n, before) in target_before {
+            let want = &before + (&online_after[&n] - &before) * tau;
+            let err = f64::try_from((&target_after[&n] - &want).abs().max()).unwrap();
+            assert!(err < 1e-7, "{n}: target is {err} away from (1 - tau) target + tau online");
+            moved |= f64::try_from((&target_after[&n] - &before).abs().max()).unwrap() > 0.0;
+        }
+        assert!(moved, "the momentum encoder did not move");
+    }
+}
+
+#[test]
+fn actor_and_td3_targets_update_every_second_step() {
+    let cfg = small_cfg();
+    assert_eq!(cfg.td3.actor_update_freq, 2);
+    let r = replay(&cfg);
+    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    for step in 1..=4u64 {
+        let actor = snapshot(store(&a, "actor"));
+        let critic_target = snapshot(store(&a, "critic_target"));
+        let critic = snapshot(store(&a, "critic"));
+        let s = a.update(&r).unwrap();
+        let changed = |before: &[(String, Tensor)], role: &str| {
+            let now = store(&a, role).variables();
+            before.iter().any(|(n, t)| !t.equal(&now[n]))
+        };
+        let even = step % 2 == 0;
+        assert_eq!(s.actor_loss.is_some(), even, "update {step}");
+        assert_eq!(changed(&actor, "actor"), even, "actor at update {step}");
+        assert_eq!(changed(&critic_target, "critic_target"), even, "critic target at update {step}");
+        assert!(changed(&critic, "critic"), "the critic updates every step ({step})");
+    }
+}
+
+#[test]
+fn consistency_loss_ignores_observations_after_the_end() {
+    let cfg = small_cfg();
+    let a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let (b, l) = (16i64, cfg.encoder.horizon as i64);
+    let obs = Tensor::randn([b, l + 1, 7], (Kind::Float, Device::Cpu));
+    let action = Tensor::randn([b, l, 3], (Kind::Float, Device::Cpu)).clamp(-1.0, 1.0);
+    // Every episode ends after transition 1: steps 2.. are masked.
+    let valid = Tensor::ones([b, l], (Kind::Float, Device::Cpu));
+    let _ = valid.narrow(1, 2, l - 2).fill_(0.0);
+    let mk = |obs: Tensor, action: Tensor| Batch {
+        obs,
+        action,
+        reward: Tensor::zeros([b, l], (Kind::Float, Device::Cpu)),
+        valid: valid.shallow_clone(),
+        nstep_return: Tensor::zeros([b], (Kind::Float, Device::Cpu)),
+        bootstrap_discount: Tensor::zeros([b], (Kind::Float, Device::Cpu)),
+        bootstrap_index: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
+    };
+    let base = mk(obs.copy(), action.copy());
+    let (l0, _) = a.representation_loss(&base, false).unwrap();
+    // Garbage after the end (observations 3.., actions 2..) changes nothing ...
+    let obs2 = obs.copy();
+    let _ = obs2.narrow(1, 3, l - 2).fill_(123.0);
+    let act2 = action.copy();
+    let _ = act2.narrow(1, 2, l - 2).fill_(0.7);
+    let (l1, _) = a.representation_loss(&mk(obs2, act2), false).unwrap();
+    assert!(f64::try_from((&l0 - &l1).abs()).unwrap() < 1e-6);
+    // ... but inside the horizon it does (the test can fail).
+    let obs3 = obs.copy();
+    let _ = obs3.narrow(1, 2, 1).fill_(5.0);
+    let (l2, _) = a.representation_loss(&mk(obs3, action.copy()), false).unwrap();
+    assert!(f64::try_from((&l0 - &l2).abs()).unwrap() > 1e-4);
+    // With the negative-cosine sign the loss is minus the weighted mean cosine:
+    // two valid steps, weights 1 and 0.9, each cosine in [-1, 1].
+    let v = f64::try_from(&l0).unwrap();
+    assert!(v.abs() <= 1.9 + 1e-6, "{v}");
+}
+
+#[test]
+fn fsq_latent_has_full_rank_at_initialisation() {
+    let mut cfg = small_cfg();
+    cfg.encoder.latent_dim = 128; // 256 latent entries
+    let a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let obs = Tensor::randn([1024, 7], (Kind::Float, Device::Cpu));
+    let d = latent_diagnostics(&a.encode(&obs), a.encoder().fsq.as_ref());
+    assert_eq!(d.full_rank, 256);
+    assert_eq!(d.rank[0], 256, "rank at tol 1e-1: {:?}", d);
+    let (mean, lo, hi) = d.active_codebook_pct.unwrap();
+    assert!(lo > 0.0 && hi <= 100.0 && mean >= lo && mean <= hi);
+}
+
+#[test]
+fn checkpoint_round_trip_restores_networks_and_optimisers() {
+    let cfg = small_cfg();
+    let r = replay(&cfg);
+    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    for _ in 0..3 {
+        a.update(&r).unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let extra = serde_json::json!({"env_step": 42});
+    let path = iqrl_learner::checkpoint::save(dir.path(), &mut a, &extra, Some(&r)).unwrap();
+    assert_eq!(iqrl_learner::checkpoint::latest(dir.path()).unwrap().unwrap(), path);
+    let mut b = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let (back, rb) = iqrl_learner::checkpoint::load(&path, &mut b).unwrap();
+    assert_eq!(back, extra);
+    assert_eq!(b.updates(), 3);
+    assert!(rb.is_some());
+    for ((role, va), (_, vb)) in a.stores().into_iter().zip(b.stores()) {
+        let (x, y) = (va.variables(), vb.variables());
+        for (n, t) in x {
+            assert!(t.equal(&y[&n]), "{role}/{n}");
+        }
+    }
+    // Same next update: the optimiser moments and the sampling RNG came back too.
+    tch::manual_seed(9);
+    let sa = a.update(&r).unwrap().values();
+    tch::manual_seed(9);
+    let sb = b.update(&r).unwrap().values();
+    assert_eq!(format!("{sa:?}"), format!("{sb:?}"));
+    // Acting weights load into an actor-side ActingPolicy by name.
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let d = dims();
+    let pi = iqrl_common::nets::ActingPolicy::new(&vs.root(), &cfg, 7, 3, &d.action_low, &d.action_high);
+    iqrl_common::weights::decode_into(&mut vs, &a.acting_weights().unwrap()).unwrap();
+    let obs = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
+    assert!(pi.act(&obs, 0.0).allclose(&a.act_tensor(&obs, 0.0), 1e-6, 1e-6, false));
+}

@@ -1,0 +1,140 @@
+//! The policy of a run directory's checkpoint, as `iqrl eval` and `iqrl export` need it:
+//! the run's config, the task's spec, and an [`ActingPolicy`] holding the checkpoint's
+//! encoder and actor weights.
+//!
+//! The checkpoint is read through the learner's own code (`checkpoint::load` into an
+//! `Agent` built from the run's config, then `Agent::acting_weights`), so what is
+//! evaluated and exported is exactly what the actors ran.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use iqrl_actor::env::EnvSpec;
+use iqrl_common::nets::ActingPolicy;
+use iqrl_common::rundir::RunDir;
+use iqrl_common::{weights, Config};
+use iqrl_learner::agent::{Agent, AgentDims};
+use iqrl_learner::checkpoint;
+use tch::{nn, Device};
+
+/// A run's policy loaded from one checkpoint, on the CPU.
+pub struct LoadedPolicy {
+    /// Its config.toml.
+    pub cfg: Config,
+    /// The task's spec (from dm_control).
+    pub spec: EnvSpec,
+    /// The checkpoint folder read.
+    pub checkpoint: PathBuf,
+    /// Env steps of the run when the checkpoint was written.
+    pub env_step: u64,
+    /// Holds the policy's variables (`encoder.*`, `actor.*`).
+    pub vs: nn::VarStore,
+    /// The encoder and actor.
+    pub policy: ActingPolicy,
+}
+
+impl LoadedPolicy {
+    /// Loads the checkpoint `ckpt-<which>` (the latest when `None`) of `run_dir`.
+    /// `expect_task`: refuse a run of another task.
+    pub fn load(
+        run_dir: &Path,
+        which: Option<u64>,
+        expect_task: Option<&str>,
+    ) -> anyhow::Result<Self> {
+        let run = RunDir::open(run_dir)?;
+        let cfg = run.read_config()?;
+        if let Some(want) = expect_task {
+            let want_task = iqrl_common::tasks::find(want)?;
+            let have_task = iqrl_common::tasks::find(&cfg.train.task)?;
+            if want_task.name != have_task.name {
+                bail!(
+                    "{} is a run of task {}, not {want}; pick a run directory of {want}",
+                    run_dir.display(),
+                    cfg.train.task
+                );
+            }
+        }
+        let ckpt = find_checkpoint(&run, which)?;
+        let spec = iqrl_actor::env::probe(&cfg.train.task, cfg.train.action_repeat)
+            .with_context(|| format!("reading the spec of task {}", cfg.train.task))?;
+        let dims = AgentDims {
+            obs_dim: spec.obs_dim,
+            action_dim: spec.action_dim,
+            action_low: spec.action_low.clone(),
+            action_high: spec.action_high.clone(),
+        };
+        let mut agent = Agent::new(&cfg, &dims, Device::Cpu)?;
+        let (extra, _) = checkpoint::load(&ckpt, &mut agent).map_err(|e| {
+            anyhow::anyhow!(
+                "checkpoint {} is corrupt, incomplete or not of this run's task {} \
+                 (obs {}, action {}): {e}",
+                ckpt.display(),
+                cfg.train.task,
+                spec.obs_dim,
+                spec.action_dim
+            )
+        })?;
+        let env_step = extra.get("env_step").and_then(|v| v.as_u64()).unwrap_or(0);
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let policy = ActingPolicy::new(
+            &vs.root(),
+            &cfg,
+            spec.obs_dim,
+            spec.action_dim,
+            &spec.action_low,
+            &spec.action_high,
+        );
+        weights::decode_into(&mut vs, &agent.acting_weights()?)?;
+        Ok(Self { cfg, spec, checkpoint: ckpt, env_step, vs, policy })
+    }
+}
+
+/// `checkpoints/ckpt-<N>` for `--checkpoint N`, else the one `checkpoints/latest` names.
+fn find_checkpoint(run: &RunDir, which: Option<u64>) -> anyhow::Result<PathBuf> {
+    let dir = run.checkpoints_dir();
+    let available = || -> String {
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter_map(|n| n.strip_prefix("ckpt-").map(|s| s.trim_start_matches('0').to_string()))
+            .map(|s| if s.is_empty() { "0".into() } else { s })
+            .collect();
+        names.sort_by_key(|s| s.parse::<u64>().unwrap_or(0));
+        if names.is_empty() {
+            "none".into()
+        } else {
+            names.join(", ")
+        }
+    };
+    let path = match which {
+        Some(n) => {
+            let p = dir.join(format!("ckpt-{n:010}"));
+            if !p.is_dir() {
+                bail!(
+                    "{} has no checkpoint {n} (checkpoints are named by update count; \
+                     available: {})",
+                    run.root().display(),
+                    available()
+                );
+            }
+            p
+        }
+        None => match checkpoint::latest(&dir)? {
+            Some(p) if p.is_dir() => p,
+            Some(p) => bail!(
+                "{}/latest names {}, which does not exist; pass --checkpoint N (available: {})",
+                dir.display(),
+                p.display(),
+                available()
+            ),
+            None => bail!(
+                "{} has no checkpoint yet (no checkpoints/latest); the run saves one every \
+                 train.checkpoint_every_episodes episodes and at its end",
+                run.root().display()
+            ),
+        },
+    };
+    Ok(path)
+}

@@ -1,0 +1,339 @@
+//! What `iqrl plot` draws: the runs' CSV files, grouped by task and variant, reduced to
+//! a mean and a 95% confidence interval over seeds.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use iqrl_common::rundir::RunDir;
+
+/// A numeric CSV: header names and rows (comment lines `#...` skipped).
+#[derive(Debug, Clone, Default)]
+pub struct Table {
+    /// Column names.
+    pub columns: Vec<String>,
+    /// Rows of raw fields.
+    pub rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    /// Reads a CSV file.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let mut lines = text.lines().filter(|l| !l.trim().is_empty() && !l.starts_with('#'));
+        let Some(header) = lines.next() else {
+            return Ok(Self::default());
+        };
+        let columns: Vec<String> = header.split(',').map(|s| s.trim().to_string()).collect();
+        let mut rows = Vec::new();
+        for (i, l) in lines.enumerate() {
+            let row: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
+            if row.len() != columns.len() {
+                bail!(
+                    "{}: data line {} has {} fields, the header has {}",
+                    path.display(),
+                    i + 1,
+                    row.len(),
+                    columns.len()
+                );
+            }
+            rows.push(row);
+        }
+        Ok(Self { columns, rows })
+    }
+
+    /// Index of a column.
+    pub fn col(&self, name: &str) -> Option<usize> {
+        self.columns.iter().position(|c| c == name)
+    }
+
+    /// `(x, y)` pairs of two numeric columns, rows with a non-finite value dropped.
+    pub fn xy(&self, x: &str, y: &str) -> Vec<(f64, f64)> {
+        let (Some(ix), Some(iy)) = (self.col(x), self.col(y)) else {
+            return Vec::new();
+        };
+        let mut pts: Vec<(f64, f64)> = self
+            .rows
+            .iter()
+            .filter_map(|r| Some((r[ix].parse::<f64>().ok()?, r[iy].parse::<f64>().ok()?)))
+            .filter(|(a, b)| a.is_finite() && b.is_finite())
+            .collect();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        pts
+    }
+}
+
+/// One run directory's curves.
+#[derive(Debug, Clone)]
+pub struct Run {
+    /// Its task.
+    pub task: String,
+    /// Its config flattened to `section.key = value` (seed and system settings removed),
+    /// from which the variant label is derived.
+    pub settings: BTreeMap<String, String>,
+    /// eval.csv: (env_step, return_mean).
+    pub eval_return: Vec<(f64, f64)>,
+    /// (env_step, rank %) of the rank column plotted.
+    pub rank: Vec<(f64, f64)>,
+    /// Name of the rank column plotted (e.g. `rank_pct_1e-2`).
+    pub rank_column: Option<String>,
+    /// (env_step, active codebook %), from `active_codebook_pct[_mean]`.
+    pub codebook: Vec<(f64, f64)>,
+}
+
+/// Keys that do not make two runs different variants.
+fn ignored(key: &str) -> bool {
+    key == "train.seed"
+        || key == "train.task"
+        || key == "train.env_steps"
+        || key.starts_with("system.")
+}
+
+impl Run {
+    /// Loads a run directory (its config.toml, eval.csv and, if present, train.csv).
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        let run = RunDir::open(dir)?;
+        let cfg = run.read_config()?;
+        let value = toml::Value::try_from(&cfg).context("config as TOML")?;
+        let mut settings = BTreeMap::new();
+        flatten("", &value, &mut settings);
+        settings.retain(|k, _| !ignored(k));
+        if !run.eval_csv().is_file() {
+            bail!("{} has no eval.csv yet (no evaluation has finished)", dir.display());
+        }
+        let eval = Table::read(&run.eval_csv())?;
+        if eval.col("return_mean").is_none() {
+            bail!("{}: no return_mean column", run.eval_csv().display());
+        }
+        let train = if run.train_csv().is_file() {
+            Table::read(&run.train_csv())?
+        } else {
+            Table::default()
+        };
+        // Latent diagnostics may be logged with the training rows or the evaluation rows;
+        // take them from train.csv when it has them.
+        let rank_of = |t: &Table| {
+            if t.col("rank_pct_1e-2").is_some() {
+                Some("rank_pct_1e-2".to_string())
+            } else {
+                t.columns.iter().find(|c| c.starts_with("rank_pct")).cloned()
+            }
+        };
+        let codebook_of = |t: &Table| {
+            ["active_codebook_pct", "active_codebook_pct_mean"]
+                .into_iter()
+                .find(|c| t.col(c).is_some())
+        };
+        let (rank_table, rank_column) = match (rank_of(&train), rank_of(&eval)) {
+            (Some(c), _) => (&train, Some(c)),
+            (None, Some(c)) => (&eval, Some(c)),
+            (None, None) => (&train, None),
+        };
+        let codebook = match (codebook_of(&train), codebook_of(&eval)) {
+            (Some(c), _) => train.xy("env_step", c),
+            (None, Some(c)) => eval.xy("env_step", c),
+            (None, None) => Vec::new(),
+        };
+        Ok(Self {
+            task: cfg.train.task.clone(),
+            settings,
+            eval_return: eval.xy("env_step", "return_mean"),
+            rank: rank_column.as_deref().map(|c| rank_table.xy("env_step", c)).unwrap_or_default(),
+            rank_column,
+            codebook,
+        })
+    }
+}
+
+fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// Runs of one task with the same settings (seeds of one variant).
+#[derive(Debug, Clone)]
+pub struct Group {
+    /// The task.
+    pub task: String,
+    /// What sets this variant apart from the task's other variants, e.g.
+    /// `encoder.quantize=false`; `iQRL` when the task has one variant.
+    pub label: String,
+    /// Its runs.
+    pub runs: Vec<Run>,
+}
+
+/// Groups runs by task, then by settings; labels name the settings that differ.
+pub fn group(runs: Vec<Run>) -> Vec<Group> {
+    let mut by_task: BTreeMap<String, Vec<Run>> = BTreeMap::new();
+    for r in runs {
+        by_task.entry(r.task.clone()).or_default().push(r);
+    }
+    let mut groups = Vec::new();
+    for (task, runs) in by_task {
+        let mut variants: Vec<(BTreeMap<String, String>, Vec<Run>)> = Vec::new();
+        for r in runs {
+            match variants.iter_mut().find(|(s, _)| *s == r.settings) {
+                Some((_, v)) => v.push(r),
+                None => variants.push((r.settings.clone(), vec![r])),
+            }
+        }
+        // Keys whose value is not the same in every variant of this task.
+        let differing: Vec<&String> = variants[0]
+            .0
+            .keys()
+            .filter(|k| variants.iter().any(|(s, _)| s.get(*k) != variants[0].0.get(*k)))
+            .collect();
+        let labels: Vec<String> = variants
+            .iter()
+            .map(|(s, _)| {
+                if differing.is_empty() {
+                    "iQRL".to_string()
+                } else {
+                    differing
+                        .iter()
+                        .map(|k| format!("{k}={}", s.get(*k).map_or("-", String::as_str)))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                }
+            })
+            .collect();
+        for ((_, runs), label) in variants.into_iter().zip(labels) {
+            groups.push(Group { task: task.clone(), label, runs });
+        }
+    }
+    groups
+}
+
+/// A curve over seeds: at each x, the mean and the 95% interval half-width (0 with
+/// one seed) and how many seeds cover x.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Band {
+    /// (x, mean, half-width, n).
+    pub points: Vec<(f64, f64, f64, usize)>,
+}
+
+/// Mean and 95% t-interval over curves, on the union of their x values; a curve counts
+/// at x when x lies within its range (linear interpolation between its points).
+pub fn band(curves: &[&[(f64, f64)]]) -> Band {
+    let mut xs: Vec<f64> = curves.iter().flat_map(|c| c.iter().map(|p| p.0)).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    let points = xs
+        .into_iter()
+        .map(|x| {
+            let ys: Vec<f64> = curves.iter().filter_map(|c| interp(c, x)).collect();
+            let n = ys.len();
+            let mean = ys.iter().sum::<f64>() / n as f64;
+            let half = if n >= 2 {
+                let var = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+                t_975(n - 1) * (var / n as f64).sqrt()
+            } else {
+                0.0
+            };
+            (x, mean, half, n)
+        })
+        .collect();
+    Band { points }
+}
+
+fn interp(c: &[(f64, f64)], x: f64) -> Option<f64> {
+    let (first, last) = (c.first()?, c.last()?);
+    if x < first.0 || x > last.0 {
+        return None;
+    }
+    let i = c.partition_point(|p| p.0 < x);
+    let b = c[i];
+    if b.0 == x || i == 0 {
+        return Some(b.1);
+    }
+    let a = c[i - 1];
+    Some(a.1 + (b.1 - a.1) * (x - a.0) / (b.0 - a.0))
+}
+
+/// The 97.5% quantile of Student's t with `df` degrees of freedom.
+pub fn t_975(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => T[df - 1],
+        _ => 1.96,
+    }
+}
+
+/// A published curve from a `--reference` CSV (columns `task,method,env_step,return_mean`).
+#[derive(Debug, Clone)]
+pub struct Reference {
+    /// Task.
+    pub task: String,
+    /// Method name, e.g. TD-MPC2.
+    pub method: String,
+    /// (env_step, return_mean), sorted.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Reads a reference CSV such as `bench/reference/peers.csv`.
+pub fn read_references(path: &Path) -> anyhow::Result<Vec<Reference>> {
+    let t = Table::read(path)?;
+    let need = ["task", "method", "env_step", "return_mean"];
+    let idx: Vec<usize> = need
+        .iter()
+        .map(|n| {
+            t.col(n).with_context(|| {
+                format!("{}: reference CSV needs columns {}", path.display(), need.join(","))
+            })
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let mut map: BTreeMap<(String, String), Vec<(f64, f64)>> = BTreeMap::new();
+    for (i, r) in t.rows.iter().enumerate() {
+        let num = |j: usize| {
+            r[idx[j]].parse::<f64>().with_context(|| {
+                format!("{}: data line {}: `{}` is not a number", path.display(), i + 1, r[idx[j]])
+            })
+        };
+        let pt = (num(2)?, num(3)?);
+        map.entry((r[idx[0]].clone(), r[idx[1]].clone())).or_default().push(pt);
+    }
+    Ok(map
+        .into_iter()
+        .map(|((task, method), mut points)| {
+            points.sort_by(|a, b| a.0.total_cmp(&b.0));
+            Reference { task, method, points }
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn band_mean_and_interval() {
+        let a = [(0.0, 0.0), (10.0, 10.0)];
+        let b = [(0.0, 2.0), (10.0, 14.0)];
+        let c = [(0.0, 1.0), (5.0, 3.0)];
+        let band = band(&[&a, &b, &c]);
+        let (x, m, h, n) = band.points[1];
+        // At x=5: a=5, b=8, c=3 -> mean 16/3, sample std sqrt(6.333), t(2)=4.303.
+        assert_eq!((x, n), (5.0, 3));
+        assert!((m - 16.0 / 3.0).abs() < 1e-12);
+        let s = ((5.0f64 - m).powi(2) + (8.0 - m).powi(2) + (3.0 - m).powi(2)) / 2.0;
+        assert!((h - 4.303 * (s / 3.0).sqrt()).abs() < 1e-9);
+        // At x=10 only a and b cover it.
+        assert_eq!(band.points[2].3, 2);
+        assert_eq!(band.points[2].1, 12.0);
+    }
+}

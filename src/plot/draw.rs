@@ -1,0 +1,203 @@
+//! Drawing the figure of `iqrl plot` with plotters: one row of three panels per task
+//! (eval return, latent rank, active codebook, each against environment steps).
+
+use anyhow::anyhow;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::data::{band, Group, Reference, Run};
+
+/// Colours of the variants, then of the reference methods (colour-blind-safe order).
+const COLORS: [RGBColor; 8] = [
+    RGBColor(0, 114, 178),
+    RGBColor(213, 94, 0),
+    RGBColor(0, 158, 115),
+    RGBColor(204, 121, 167),
+    RGBColor(230, 159, 0),
+    RGBColor(86, 180, 233),
+    RGBColor(120, 120, 120),
+    RGBColor(0, 0, 0),
+];
+const REF_COLORS: [RGBColor; 3] =
+    [RGBColor(90, 90, 90), RGBColor(160, 60, 60), RGBColor(60, 120, 60)];
+
+/// Which curve of a run a panel shows.
+#[derive(Debug, Clone, Copy)]
+enum Panel {
+    Return,
+    Rank,
+    Codebook,
+}
+
+impl Panel {
+    fn title(self, task: &str, rank_col: Option<&str>) -> String {
+        match self {
+            Panel::Return => format!("{task}: eval return"),
+            Panel::Rank => {
+                let thr = rank_col.and_then(|c| c.strip_prefix("rank_pct_")).unwrap_or("1e-2");
+                format!("{task}: latent rank (sv > {thr})")
+            }
+            Panel::Codebook => format!("{task}: active FSQ codebook"),
+        }
+    }
+    fn y_label(self) -> &'static str {
+        match self {
+            Panel::Return => "episode return (mean, 95% CI)",
+            Panel::Rank => "rank (% of latent dim)",
+            Panel::Codebook => "codes used (% of batch)",
+        }
+    }
+    fn curve(self, r: &Run) -> &[(f64, f64)] {
+        match self {
+            Panel::Return => &r.eval_return,
+            Panel::Rank => &r.rank,
+            Panel::Codebook => &r.codebook,
+        }
+    }
+}
+
+/// Draws every task's row into `root`.
+pub fn figure<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    groups: &[Group],
+    refs: &[Reference],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
+    let mut tasks: Vec<&str> = groups.iter().map(|g| g.task.as_str()).collect();
+    tasks.dedup();
+    let rows = root.split_evenly((tasks.len(), 3));
+    for (t, task) in tasks.iter().enumerate() {
+        let gs: Vec<&Group> = groups.iter().filter(|g| g.task == *task).collect();
+        let rs: Vec<&Reference> = refs.iter().filter(|r| r.task == *task).collect();
+        for (c, panel) in [Panel::Return, Panel::Rank, Panel::Codebook].into_iter().enumerate() {
+            draw_panel(&rows[t * 3 + c], task, &gs, if c == 0 { &rs } else { &[] }, panel)
+                .map_err(|e| anyhow!("drawing {task}: {e}"))?;
+        }
+    }
+    root.present().map_err(|e| anyhow!("writing the figure: {e}"))
+}
+
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    task: &str,
+    groups: &[&Group],
+    refs: &[&Reference],
+    panel: Panel,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let bands: Vec<_> = groups
+        .iter()
+        .map(|g| band(&g.runs.iter().map(|r| panel.curve(r)).collect::<Vec<_>>()))
+        .collect();
+    let mut x_max = 0.0f64;
+    let mut y_max = 0.0f64;
+    for b in &bands {
+        for &(x, m, h, _) in &b.points {
+            x_max = x_max.max(x);
+            y_max = y_max.max(m + h);
+        }
+    }
+    for r in refs {
+        for &(x, y) in &r.points {
+            x_max = x_max.max(x);
+            y_max = y_max.max(y);
+        }
+    }
+    let x_max = if x_max > 0.0 { x_max * 1.02 } else { 1000.0 };
+    let y_max = match panel {
+        Panel::Return => (y_max * 1.08).max(10.0),
+        Panel::Rank | Panel::Codebook => 105.0,
+    };
+    let rank_col = groups.iter().flat_map(|g| &g.runs).find_map(|r| r.rank_column.as_deref());
+    let font_px = (area.dim_in_pixel().1 as f64 / 22.0).clamp(11.0, 20.0) as u32;
+    let mut chart = ChartBuilder::on(area)
+        .caption(panel.title(task, rank_col), ("sans-serif", font_px + 2))
+        .margin(8)
+        .x_label_area_size(font_px * 3)
+        .y_label_area_size(font_px * 4)
+        .build_cartesian_2d(0.0..x_max, 0.0..y_max)?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps")
+        .y_desc(panel.y_label())
+        .x_label_formatter(&|x| steps_label(*x))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .x_labels(6)
+        .y_labels(6)
+        .label_style(("sans-serif", font_px))
+        .axis_desc_style(("sans-serif", font_px))
+        .light_line_style(RGBColor(245, 245, 245))
+        .draw()?;
+
+    let mut any = false;
+    for (i, (g, b)) in groups.iter().zip(&bands).enumerate() {
+        if b.points.is_empty() {
+            continue;
+        }
+        any = true;
+        let color = COLORS[i % COLORS.len()];
+        if b.points.iter().any(|p| p.2 > 0.0) {
+            let mut poly: Vec<(f64, f64)> = b.points.iter().map(|p| (p.0, p.1 + p.2)).collect();
+            poly.extend(b.points.iter().rev().map(|p| (p.0, (p.1 - p.2).max(0.0))));
+            chart.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.2))))?;
+        }
+        let n_max = b.points.iter().map(|p| p.3).max().unwrap_or(0);
+        let label = format!("{} ({} seed{})", g.label, n_max, if n_max == 1 { "" } else { "s" });
+        chart
+            .draw_series(LineSeries::new(
+                b.points.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))?
+            .label(label)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            });
+    }
+    for (i, r) in refs.iter().enumerate() {
+        any = true;
+        let color = REF_COLORS[i % REF_COLORS.len()];
+        chart.draw_series(LineSeries::new(
+            r.points.iter().copied(),
+            color.mix(0.6).stroke_width(1),
+        ))?;
+        chart
+            .draw_series(r.points.iter().map(|&p| TriangleMarker::new(p, 5, color.filled())))?
+            .label(format!("{} (published)", r.method))
+            .legend(move |(x, y)| TriangleMarker::new((x + 9, y), 5, color.filled()));
+    }
+    if any {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .label_font(("sans-serif", font_px))
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(200, 200, 200))
+            .draw()?;
+    } else {
+        let (w, h) = area.dim_in_pixel();
+        area.draw(&Text::new(
+            "no data in this run's CSV files",
+            (w as i32 / 3, h as i32 / 2),
+            ("sans-serif", font_px).into_font().color(&RGBColor(120, 120, 120)),
+        ))?;
+    }
+    Ok(())
+}
+
+/// `0`, `250k`, `1M`, `1.5M`.
+fn steps_label(x: f64) -> String {
+    if x >= 1e6 {
+        format!("{}M", trim(x / 1e6))
+    } else if x >= 1e3 {
+        format!("{}k", trim(x / 1e3))
+    } else {
+        format!("{}", x as i64)
+    }
+}
+
+fn trim(v: f64) -> String {
+    let s = format!("{v:.1}");
+    s.strip_suffix(".0").map(str::to_string).unwrap_or(s)
+}

@@ -1,0 +1,89 @@
+//! `iqrl plot` on two run directories (written by `RunDir` and `RunLogger`, the
+//! trainer's own writers) draws PNG and SVG figures of the size asked for.
+
+use std::path::Path;
+use std::process::Command;
+
+use iqrl_common::{rundir::RunDir, Config};
+use iqrl_learner::metrics::RunLogger;
+
+/// A run of `seed` with eval and train rows every 2000 env steps up to 20000.
+fn fake_run(parent: &Path, seed: u64) -> RunDir {
+    let mut cfg = Config::default();
+    cfg.train.seed = seed;
+    let run = RunDir::create(&cfg, Some(&parent.join(format!("walker-walk-s{seed}")))).unwrap();
+    let log = RunLogger::new(&run).unwrap();
+    for i in 1..=10u64 {
+        let x = i as f64;
+        let ret = 30.0 * x + 10.0 * seed as f64;
+        log.eval(i * 2000, &[("episode", x), ("return_mean", ret), ("return_std", 5.0)]).unwrap();
+        log.train(
+            i * 2000,
+            &[
+                ("update", 1000.0 * x),
+                ("q_loss", 1.0 / x),
+                ("rank_pct_1e-2", 90.0 - 2.0 * x),
+                ("active_codebook_pct", 50.0 + x),
+            ],
+        )
+        .unwrap();
+    }
+    run
+}
+
+/// Width and height from a PNG's IHDR chunk.
+fn png_size(path: &Path) -> (u32, u32) {
+    let b = std::fs::read(path).unwrap();
+    assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n", "not a PNG");
+    assert_eq!(&b[12..16], b"IHDR");
+    let be = |o: usize| u32::from_be_bytes(b[o..o + 4].try_into().unwrap());
+    (be(16), be(20))
+}
+
+#[test]
+fn plot_of_two_runs_writes_a_png_of_the_asked_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = fake_run(tmp.path(), 1);
+    let b = fake_run(tmp.path(), 2);
+    let out = tmp.path().join("fig.png");
+    let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/reference/peers.csv");
+    let st = Command::new(env!("CARGO_BIN_EXE_iqrl"))
+        .arg("plot")
+        .args([a.root(), b.root()])
+        .arg("--out")
+        .arg(&out)
+        .arg("--reference")
+        .arg(&reference)
+        .args(["--width", "900", "--height", "360"])
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "iqrl plot failed: {}", String::from_utf8_lossy(&st.stderr));
+    assert_eq!(png_size(&out), (900, 360));
+    let len = std::fs::metadata(&out).unwrap().len();
+    assert!(len > 10_000, "a figure with curves and text is more than {len} bytes");
+
+    let svg = tmp.path().join("fig.svg");
+    let st = Command::new(env!("CARGO_BIN_EXE_iqrl"))
+        .arg("plot")
+        .args([a.root(), b.root()])
+        .arg("--out")
+        .arg(&svg)
+        .args(["--width", "1200", "--height", "400"])
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "iqrl plot failed: {}", String::from_utf8_lossy(&st.stderr));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.contains(r#"width="1200""#) && text.contains(r#"height="400""#));
+    for want in ["walker-walk: eval return", "environment steps", "iQRL (2 seeds)", "latent rank"] {
+        assert!(text.contains(want), "the SVG has no text `{want}`");
+    }
+}
+
+#[test]
+fn plot_of_a_directory_that_is_not_a_run_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let st = Command::new(env!("CARGO_BIN_EXE_iqrl")).arg("plot").arg(tmp.path()).output().unwrap();
+    assert!(!st.status.success());
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("no config.toml"), "{err}");
+}
