@@ -2,6 +2,7 @@
 //! its flags there and calls into the library crates.
 
 mod cmd;
+mod logfile;
 mod plot;
 
 use clap::Parser;
@@ -36,5 +37,11 @@ fn init_tracing(level: Option<&str>) {
         Some(l) => EnvFilter::new(l),
         None => EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
     };
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    use tracing_subscriber::prelude::*;
+    // stderr for people, and the run's log file (plain text) once a command attaches it.
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
+        .with(tracing_subscriber::fmt::layer().with_ansi(false).with_writer(logfile::writer))
+        .init();
 }

@@ -1,9 +1,10 @@
 //! Deployment tests: run the harness scripts of `deploy/test/` so that `cargo test`
 //! (and so scripts/test and CI) covers `deploy/`:
 //! a real single-machine Slurm cluster running the heterogeneous batch script with the
-//! real `iqrl learner` and `iqrl actor`, a cancel-and-resume of such a run, the
-//! Kubernetes manifests against the Kubernetes schemas, and static checks of the shell
-//! scripts and Dockerfiles. Each script prints what it did; a failure shows its output.
+//! real `iqrl learner` and `iqrl actor`, a cancel-and-resume and a requeue of such a
+//! run, the restart logic shared with Kubernetes against a real learner, the Kubernetes
+//! manifests against the Kubernetes schemas, and static checks of the shell scripts and
+//! Dockerfiles. Each script prints what it did; a failure shows its output.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -55,6 +56,12 @@ fn k8s_manifests_validate_against_kubernetes_1_33_schemas() {
 #[test]
 fn deploy_shell_scripts_and_dockerfiles_pass_static_checks() {
     run_script("lint", &[]);
+}
+
+#[test]
+fn learner_start_resumes_or_starts_over_by_what_the_run_dir_holds() {
+    let work = workdir("learner-restart");
+    run_script("learner-restart", &[env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);
 }
 
 #[test]

@@ -19,12 +19,23 @@ fn every_acknowledged_transition_is_stored_once_and_weights_advance() {
         dir.path(),
         "learner",
         "127.0.0.1:0",
-        &[fresh_args(&run, budget, &[]), vec!["--wait-final-eval".into(), "120".into(), "--publish-every-updates".into(), "50".into()]].concat(),
+        &[
+            fresh_args(&run, budget, &[]),
+            vec![
+                "--wait-final-eval".into(),
+                "120".into(),
+                "--publish-every-updates".into(),
+                "50".into(),
+            ],
+        ]
+        .concat(),
     );
     let url = format!("http://{addr}");
     let actor = |name: &str, extra: &[&str]| {
-        let mut a: Vec<String> =
-            ["actor", "--learner", &url, "--chunk-steps", "25"].iter().map(|s| s.to_string()).collect();
+        let mut a: Vec<String> = ["actor", "--learner", &url, "--chunk-steps", "25"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
         a.extend(extra.iter().map(|s| s.to_string()));
         spawn(dir.path(), name, &a)
     };
@@ -51,7 +62,7 @@ fn every_acknowledged_transition_is_stored_once_and_weights_advance() {
     assert!(st(&s, "duplicate_chunks") > 0, "the chaotic actor's resends were not seen: {s}");
     assert!(b["reconnects"].as_u64().unwrap() > 0, "{b}");
     // UTD 1: one update per stored agent step once the budget is spent.
-    assert_eq!(st(&s, "updates"), st(&s, "agent_steps"), "{s}");
+    assert_eq!(st(&s, "updates"), utd_target(&s), "{s}");
     // Weights advance and both actors acted with versions past the initial one.
     assert!(st(&s, "weights_version") > 5, "{s}");
     for x in [&a, &b] {
@@ -65,7 +76,10 @@ fn every_acknowledged_transition_is_stored_once_and_weights_advance() {
     let csv = std::fs::read_to_string(run.join("eval.csv")).unwrap();
     let mut lines = csv.lines();
     assert!(
-        lines.next().unwrap().starts_with("env_step,episode,return_mean,return_std,weights_version"),
+        lines
+            .next()
+            .unwrap()
+            .starts_with("env_step,episode,return_mean,return_std,weights_version"),
         "{csv}"
     );
     let rows: Vec<Vec<f64>> =

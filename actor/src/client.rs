@@ -21,8 +21,8 @@ use std::time::{Duration, Instant};
 
 use iqrl_common::proto::learner_client::LearnerClient;
 use iqrl_common::proto::{
-    Counters, EvalReport, HelloReply, HelloRequest, RegisterReply, RegisterRequest, TransitionChunk, WeightsRequest,
-    MAX_MESSAGE_BYTES,
+    Counters, EvalReport, HelloReply, HelloRequest, RegisterReply, RegisterRequest,
+    TransitionChunk, WeightsRequest, MAX_MESSAGE_BYTES,
 };
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
@@ -49,6 +49,8 @@ pub struct ClientOptions {
     /// acks read and resend all unacknowledged ones, ignoring what the learner says
     /// it has stored (so the learner's duplicate dropping is exercised).
     pub chaos_reconnect_every: Option<u64>,
+    /// Set by a signal handler: blocking calls return instead of waiting on.
+    pub interrupt: Arc<AtomicBool>,
 }
 
 /// Adds the bearer token to every request.
@@ -218,7 +220,11 @@ fn transitions(c: &TransitionChunk) -> u64 {
 impl Link {
     /// Connects and registers (retrying with backoff until `give_up_after`), then starts
     /// the ingest session (train role) and the weights subscription.
-    pub fn start(opts: ClientOptions, request: RegisterRequest, ingest: bool) -> Result<(Self, RegisterReply)> {
+    pub fn start(
+        opts: ClientOptions,
+        request: RegisterRequest,
+        ingest: bool,
+    ) -> Result<(Self, RegisterReply)> {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
@@ -255,7 +261,7 @@ impl Link {
         let mut ob = self.shared.outbox.lock().expect("not poisoned");
         while ob.pending.len() >= self.shared.opts.window.max(1) {
             self.check()?;
-            if self.counters().done {
+            if self.counters().done || self.shared.opts.interrupt.load(Ordering::SeqCst) {
                 return Ok(ob.next_seq);
             }
             ob = self.shared.room.wait_timeout(ob, Duration::from_millis(200)).expect("ok").0;
@@ -275,7 +281,11 @@ impl Link {
     pub fn flush(&self, timeout: Duration) -> Result<bool> {
         let end = Instant::now() + timeout;
         let mut ob = self.shared.outbox.lock().expect("not poisoned");
-        while !ob.pending.is_empty() && Instant::now() < end && !self.counters().done {
+        while !ob.pending.is_empty()
+            && Instant::now() < end
+            && !self.counters().done
+            && !self.shared.opts.interrupt.load(Ordering::SeqCst)
+        {
             self.check()?;
             ob = self.shared.room.wait_timeout(ob, Duration::from_millis(100)).expect("ok").0;
         }
@@ -302,7 +312,13 @@ impl Link {
 
     /// The newest weights if newer than `have`.
     pub fn weights_newer_than(&self, have: u64) -> Option<Weights> {
-        self.shared.weights.lock().expect("not poisoned").as_ref().filter(|w| w.version > have).cloned()
+        self.shared
+            .weights
+            .lock()
+            .expect("not poisoned")
+            .as_ref()
+            .filter(|w| w.version > have)
+            .cloned()
     }
 
     /// `(chunks, transitions)` acknowledged so far.

@@ -148,6 +148,7 @@ pub fn describe(_tasks: &[&str], _action_repeat: u32) -> Result<Vec<TaskInfo>> {
     Err(crate::error::ActorError::NoPython)
 }
 
+#[cfg(feature = "python")]
 fn check_repeat(action_repeat: u32) -> Result<()> {
     if action_repeat == 0 {
         return Err(crate::error::ActorError::EnvUsage(
@@ -222,5 +223,13 @@ mod tests {
         }
         assert_eq!(env_seed(1, 2, 3), env_seed(1, 2, 3));
         assert_ne!(env_seed(1, 2, 3), env_seed(1, 3, 2));
+    }
+
+    /// Actor workers and the trainer hold a `VecEnv` on whichever thread runs them.
+    #[cfg(feature = "python")]
+    #[test]
+    fn vec_env_is_send_and_sync() {
+        fn both<T: Send + Sync>() {}
+        both::<VecEnv>();
     }
 }

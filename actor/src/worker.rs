@@ -179,7 +179,11 @@ pub fn train(
         let ended = (0..k).any(|i| b.done(i));
         if ended || in_chunk >= opts.chunk_steps {
             let segments = std::mem::replace(&mut segs, empty_segments(k));
-            link.push(TransitionChunk { segments, weights_version: chunk_version, ..Default::default() })?;
+            link.push(TransitionChunk {
+                segments,
+                weights_version: chunk_version,
+                ..Default::default()
+            })?;
             in_chunk = 0;
             chunk_version = 0;
         }
@@ -257,7 +261,12 @@ pub fn eval(
             break;
         }
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
-        tracing::info!(version = policy.version, env_step = policy.version_env_step, return_mean = mean, "evaluated");
+        tracing::info!(
+            version = policy.version,
+            env_step = policy.version_env_step,
+            return_mean = mean,
+            "evaluated"
+        );
         link.report_eval(EvalReport {
             actor_id: reply.actor_id,
             weights_version: policy.version,

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{CommonError, Result};
 
 /// Every setting of a run. Sections: `train`, `td3`, `encoder`, `explore`, `system`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// What to train and for how long.
@@ -160,18 +160,6 @@ pub struct SystemConfig {
     pub log_every_updates: u64,
     /// Environments stepped together by one actor.
     pub envs_per_actor: usize,
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Self {
-            train: TrainConfig::default(),
-            td3: Td3Config::default(),
-            encoder: EncoderConfig::default(),
-            explore: ExploreConfig::default(),
-            system: SystemConfig::default(),
-        }
-    }
 }
 
 impl Default for TrainConfig {
@@ -434,7 +422,7 @@ impl Config {
         if !(0.0..=1.0).contains(&e.gamma_rep) {
             return bad("encoder.gamma_rep", format!("must be in [0, 1], got {}", e.gamma_rep));
         }
-        if !(e.grad_clip > 0.0) {
+        if e.grad_clip.is_nan() || e.grad_clip <= 0.0 {
             return bad("encoder.grad_clip", format!("must be positive, got {}", e.grad_clip));
         }
         if x.std_start < 0.0 || x.std_end < 0.0 {

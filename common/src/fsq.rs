@@ -89,10 +89,27 @@ impl Fsq {
         *grouped.last_mut().unwrap() = last / c;
         grouped.push(c);
         let v = x.reshape(grouped.as_slice());
+        if !x.requires_grad() {
+            // No gradient wanted (targets, acting): the same arithmetic, in place, so
+            // one buffer is allocated instead of seven.
+            return tch::no_grad(|| {
+                let mut t = v + &self.shift;
+                let _ = t.tanh_();
+                let _ = t.g_mul_(&self.half_l);
+                let _ = t.g_sub_(&self.offset);
+                let _ = t.round_();
+                let _ = t.g_div_(&self.half_width);
+                t.reshape(shape.as_slice())
+            });
+        }
         let bounded = (v + &self.shift).tanh() * &self.half_l - &self.offset;
         // round_ste(x) = x + stopgrad(round(x) - x)
-        let q = &bounded + (bounded.round() - &bounded).detach();
-        (q / &self.half_width).reshape(shape.as_slice())
+        let delta = tch::no_grad(|| {
+            let mut r = bounded.round();
+            let _ = r.g_sub_(&bounded);
+            r
+        });
+        ((bounded + delta) / &self.half_width).reshape(shape.as_slice())
     }
 
     /// Level index of every channel, `{0, ..., L_i - 1}`, of normalised codes
@@ -124,11 +141,12 @@ mod tests {
         let f = Fsq::new(&[8], tch::Device::Cpu);
         let x = Tensor::linspace(-20.0, 20.0, 2001, (Kind::Float, tch::Device::Cpu)).view([-1, 1]);
         let codes = f.quantize(&x);
-        let uniq: Vec<f32> = Vec::try_from(codes.flatten(0, -1).unique_dim(0, true, false, false).0)
-            .unwrap();
+        let uniq: Vec<f32> =
+            Vec::try_from(codes.flatten(0, -1).unique_dim(0, true, false, false).0).unwrap();
         let want: Vec<f32> = (-4..4).map(|i| i as f32 / 4.0).collect();
         assert_eq!(uniq, want);
-        let idx: Vec<i64> = Vec::try_from(f.indices(&codes.narrow(0, 0, 1)).flatten(0, -1)).unwrap();
+        let idx: Vec<i64> =
+            Vec::try_from(f.indices(&codes.narrow(0, 0, 1)).flatten(0, -1)).unwrap();
         assert_eq!(idx, vec![0]);
     }
 

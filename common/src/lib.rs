@@ -8,7 +8,7 @@
 //! - [`weights`]: the safetensors codec that moves weights between processes by name.
 //! - [`proto`]: the generated gRPC types of `proto/iqrl/v1/*.proto`.
 //! - [`rundir`]: the layout of a run directory.
-//! - [`error`]: [`CommonError`].
+//! - [`error`]: the crate's error type, [`CommonError`].
 
 pub mod config;
 pub mod error;

@@ -209,7 +209,11 @@ impl Actor {
     /// Adds Gaussian noise of std `noise_std x scale`, clipped to the bounds.
     /// Always clamps, so that rounding never puts a deterministic action out of bounds.
     pub fn explore(&self, a: &Tensor, noise_std: f64) -> Tensor {
-        let a = if noise_std > 0.0 { a + a.randn_like() * noise_std * &self.scale } else { a.shallow_clone() };
+        let a = if noise_std > 0.0 {
+            a + a.randn_like() * noise_std * &self.scale
+        } else {
+            a.shallow_clone()
+        };
         a.clamp_tensor(Some(&self.low), Some(&self.high))
     }
 }
@@ -235,9 +239,7 @@ impl EnsembleLinear {
     /// orthogonal, as with `E` separate `nn.Linear`s), zero bias.
     pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64) -> Self {
         let w: Vec<Tensor> = (0..e)
-            .map(|_| {
-                nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[out, inp], p.device()).tr()
-            })
+            .map(|_| nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[out, inp], p.device()).tr())
             .collect();
         let weight = p.var_copy("weight", &Tensor::stack(&w, 0));
         let bias = p.zeros("bias", &[e, 1, out]);
@@ -367,8 +369,7 @@ impl ActingPolicy {
         assert_eq!(action_low.len(), action_dim, "action_low has the wrong length");
         assert_eq!(action_high.len(), action_dim, "action_high has the wrong length");
         let encoder = Encoder::new(&(p / "encoder"), cfg, obs_dim as i64);
-        let actor =
-            Actor::new(&(p / "actor"), cfg, encoder.latent_size(), action_low, action_high);
+        let actor = Actor::new(&(p / "actor"), cfg, encoder.latent_size(), action_low, action_high);
         Self { encoder, actor }
     }
 

@@ -76,10 +76,10 @@ def cross_check(docs, built):
             fail(f"the learner's {probe} must be a grpc probe on its gRPC port")
     mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
     claims = [t["metadata"]["name"] for t in spec.get("volumeClaimTemplates", [])]
-    if "runs" not in claims or "IQRL_RUN_DIR" not in env_of(c):
+    if "runs" not in claims or "IQRL_RUNS" not in env_of(c):
         fail("the learner needs a persistent volume for its run directories")
-    if not env_of(c)["IQRL_RUN_DIR"].startswith(mounts["runs"] + "/"):
-        fail("IQRL_RUN_DIR must lie on the runs volume")
+    if env_of(c)["IQRL_RUNS"].rstrip("/") != mounts["runs"].rstrip("/"):
+        fail("IQRL_RUNS (the parent of the run directory) must be the runs volume")
 
     # The Service reaches the learner pod on its gRPC port.
     labels = spec["template"]["metadata"]["labels"]
@@ -110,6 +110,9 @@ def cross_check(docs, built):
                     cm = ef["configMapRef"]["name"]
                     if ("ConfigMap", cm) not in names:
                         fail(f"{d['metadata']['name']} reads a missing ConfigMap {cm}")
+        cms = [d for d in objs if d["kind"] == "ConfigMap"]
+        if len(cms) != 1 or not {"IQRL_TASK", "IQRL_RUN_NAME"} <= set(cms[0].get("data", {})):
+            fail("the build must hold one ConfigMap (run.env) with IQRL_TASK and IQRL_RUN_NAME")
         secrets = [d for d in objs if d["kind"] == "Secret"]
         if len(secrets) != 1 or "token" not in secrets[0].get("data", {}):
             fail("the build must hold one Secret with the key `token`")

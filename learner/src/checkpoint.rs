@@ -146,7 +146,9 @@ pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option
         let prefix = format!("{role}/");
         let mine: HashMap<String, Tensor> = nets
             .iter()
-            .filter_map(|(n, t)| n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone())))
+            .filter_map(|(n, t)| {
+                n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone()))
+            })
             .collect();
         weights::copy_into(vs, &mine)?;
     }
@@ -156,7 +158,9 @@ pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option
         let prefix = format!("{role}/");
         let mine: HashMap<String, Tensor> = opts
             .iter()
-            .filter_map(|(n, t)| n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone())))
+            .filter_map(|(n, t)| {
+                n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone()))
+            })
             .collect();
         let step = state.optimiser_steps.get(role).copied().unwrap_or(0);
         opt.load_state(&mine, step).map_err(LearnerError::Checkpoint)?;

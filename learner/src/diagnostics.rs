@@ -55,7 +55,8 @@ pub fn latent_diagnostics(z: &Tensor, fsq: Option<&Fsq>) -> LatentDiagnostics {
     // Singular values only (torch.svd with compute_uv = false).
     let (_, s, _) = z.to_kind(Kind::Double).svd(true, false);
     let n = s.size()[0];
-    let rank = RANK_TOLERANCES.map(|(tol, _)| i64::try_from(s.gt(tol).sum(Kind::Int64)).unwrap_or(0));
+    let rank =
+        RANK_TOLERANCES.map(|(tol, _)| i64::try_from(s.gt(tol).sum(Kind::Int64)).unwrap_or(0));
     let smax = f64::try_from(s.max()).unwrap_or(f64::NAN);
     let smin = f64::try_from(s.min()).unwrap_or(f64::NAN);
     let active = fsq.map(|f| {
@@ -75,7 +76,12 @@ pub fn latent_diagnostics(z: &Tensor, fsq: Option<&Fsq>) -> LatentDiagnostics {
         let hi = per.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         (mean, lo, hi)
     });
-    LatentDiagnostics { rank, full_rank: n, condition_number: smax / smin, active_codebook_pct: active }
+    LatentDiagnostics {
+        rank,
+        full_rank: n,
+        condition_number: smax / smin,
+        active_codebook_pct: active,
+    }
 }
 
 #[cfg(test)]

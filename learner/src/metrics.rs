@@ -10,20 +10,22 @@
 //! `eval.csv`, one row per evaluation; it starts with
 //! - `env_step`, `episode` (training episodes completed), `return_mean` and `return_std`
 //!   (mean and population std of the undiscounted return over the deterministic
-//!   evaluation episodes), followed by whatever the writer adds, conventionally
-//!   `return_min`, `return_max`, `episodes` (evaluation episodes averaged),
-//!   `weights_version` (the policy version that was evaluated).
+//!   evaluation episodes), followed by what the writer adds; the synchronous trainer
+//!   writes `return_min`, `return_max`, `episodes` (evaluation episodes averaged),
+//!   `updates`, the latent diagnostics of a replay batch (`rank_1e-1`, `rank_1e-2`,
+//!   `rank_1e-3`: matrix rank with singular values above the threshold; `rank_pct_*`:
+//!   the same in % of the latent size; `rank_full`; `condition_number`;
+//!   `active_codebook_pct_mean|min|max`: distinct FSQ codes per latent dimension in a
+//!   batch, in % of the batch) and the last update's statistics (as in `train.csv`).
 //!
-//! `train.csv`, one row per `system.log_every_updates` updates; conventional columns
-//! (the writer chooses which; names follow these spellings):
-//! - `update` (updates done), `q_loss`, `pi_loss`, `rep_loss` (Eq. 5, 6, 7), `q_mean`,
-//!   `q_std`, `grad_norm_enc`, `explore_std`;
-//! - `rank_pct_1e-2`, `rank_pct_1e-3` ... (matrix rank of a batch of latents as a percent
-//!   of the latent dimension, singular values above the threshold), `active_codebook_pct`
-//!   (distinct FSQ codes used in a batch as a percent of the batch);
-//! - `updates_per_s`, `env_steps_per_s`, `replay_size`, `weights_lag_mean`,
-//!   `weights_lag_max` (learner weights version minus the version actors act with),
-//!   `wall_s` (seconds since the run started).
+//! `train.csv`, one row per `system.log_every_updates` updates; the writer chooses the
+//! columns; these are the spellings in use:
+//! - `update` (updates done), `rep_loss` (Eq. 5), `rep_cosine`, `critic_loss` (Eq. 6),
+//!   `actor_loss` (Eq. 7), `q_mean`, `q_std`, `q_min`, `q_max`, `target_mean`,
+//!   `rep_grad_norm`, `critic_grad_norm`, `explore_std`;
+//! - `replay_size`, `wall_s` (seconds since the run started), and in distributed runs
+//!   `updates_per_s`, `env_steps_per_s`, `weights_lag_mean`, `weights_lag_max` (learner
+//!   weights version minus the version actors act with).
 //!
 //! # TensorBoard tags
 //! Each row is also written as one TensorBoard event at step `env_step` under `tb/`,

@@ -376,7 +376,7 @@ impl ReplayBuffer {
             let mut ended = false;
             ends.iter_mut().for_each(|e| *e = None);
             out.obs.extend_from_slice(&self.obs[slot * od..(slot + 1) * od]);
-            for j in 0..l {
+            for (j, end) in ends.iter_mut().enumerate() {
                 if !ended {
                     let f = self.flags[slot];
                     debug_assert!(f & HAS_TRANSITION != 0, "ready window without transition");
@@ -386,7 +386,7 @@ impl ReplayBuffer {
                     out.reward[row] = self.reward[slot];
                     out.valid[row] = 1.0;
                     if f & (TERMINATED | TRUNCATED) != 0 {
-                        ends[j] = Some(f & TERMINATED != 0);
+                        *end = Some(f & TERMINATED != 0);
                         ended = true;
                     }
                     slot = self.next[slot] as usize;
@@ -442,12 +442,18 @@ impl ReplayBuffer {
         let bad = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidData, m);
         let mut line = String::new();
         r.read_line(&mut line)?;
-        let h: serde_json::Value = serde_json::from_str(&line).map_err(|e| bad(format!("replay header: {e}")))?;
+        let h: serde_json::Value =
+            serde_json::from_str(&line).map_err(|e| bad(format!("replay header: {e}")))?;
         if h["format"] != "iqrl-replay-1" {
             return Err(bad("not an iqrl replay file".into()));
         }
         let u = |k: &str| h[k].as_u64().ok_or_else(|| bad(format!("replay header lacks `{k}`")));
-        let mut b = Self::new(u("capacity")? as usize, u("obs_dim")? as usize, u("action_dim")? as usize, u("window")? as usize);
+        let mut b = Self::new(
+            u("capacity")? as usize,
+            u("obs_dim")? as usize,
+            u("action_dim")? as usize,
+            u("window")? as usize,
+        );
         let slots = u("slots")? as usize;
         let mut f32s = |n: usize| -> std::io::Result<Vec<f32>> {
             let mut buf = vec![0u8; n * 4];
@@ -461,7 +467,8 @@ impl ReplayBuffer {
         r.read_exact(&mut b.flags)?;
         let mut buf = vec![0u8; slots * 4];
         r.read_exact(&mut buf)?;
-        b.next = buf.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        b.next =
+            buf.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         let mut buf = vec![0u8; slots * 8];
         r.read_exact(&mut buf)?;
         b.stamp = buf.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap())).collect();
@@ -469,12 +476,24 @@ impl ReplayBuffer {
         b.ready = u("ready")? as usize;
         b.transitions = u("transitions")? as usize;
         for s in h["streams"].as_array().cloned().unwrap_or_default() {
-            let g = |k: &str| s[k].as_u64().ok_or_else(|| bad(format!("replay stream lacks `{k}`")));
+            let g =
+                |k: &str| s[k].as_u64().ok_or_else(|| bad(format!("replay stream lacks `{k}`")));
             let pending = s["pending"]
                 .as_array()
-                .map(|a| a.iter().filter_map(|p| Some((p[0].as_u64()? as usize, p[1].as_u64()?))).collect())
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|p| Some((p[0].as_u64()? as usize, p[1].as_u64()?)))
+                        .collect()
+                })
                 .unwrap_or_default();
-            b.streams.insert(g("id")?, Stream { current: g("current")? as usize, current_stamp: g("current_stamp")?, pending });
+            b.streams.insert(
+                g("id")?,
+                Stream {
+                    current: g("current")? as usize,
+                    current_stamp: g("current_stamp")?,
+                    pending,
+                },
+            );
         }
         Ok(b)
     }

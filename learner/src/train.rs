@@ -12,6 +12,7 @@
 //!    "start of training" row, before any update);
 //! 3. once the random episodes are done: `agent steps x K x train.utd` updates;
 //! 4. every `train.checkpoint_every_episodes` episodes: a checkpoint.
+//!
 //! After the last episode: a final evaluation (unless step 2 just did one) and a
 //! checkpoint. On CPU the same seed gives the same `eval.csv`.
 
@@ -68,7 +69,12 @@ pub struct EvalRow {
 }
 
 /// Samples up to `n` observations from `replay` and computes their latent diagnostics.
-pub fn diagnose(agent: &Agent, replay: &ReplayBuffer, n: usize, rng: &mut ChaCha8Rng) -> Result<Option<LatentDiagnostics>> {
+pub fn diagnose(
+    agent: &Agent,
+    replay: &ReplayBuffer,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<LatentDiagnostics>> {
     if replay.sampleable() == 0 {
         return Ok(None);
     }
@@ -115,8 +121,9 @@ mod sync {
             let t = &cfg.train;
             let k = cfg.system.envs_per_actor;
             let env = VecEnv::new(&t.task, k, t.seed, 0, t.action_repeat)?;
-            let eval_seeds: Vec<u64> =
-                (0..t.eval_episodes.max(1) as u64).map(|i| env_seed(t.seed, EVAL_ACTOR_ID, i)).collect();
+            let eval_seeds: Vec<u64> = (0..t.eval_episodes.max(1) as u64)
+                .map(|i| env_seed(t.seed, EVAL_ACTOR_ID, i))
+                .collect();
             let eval_env = VecEnv::with_seeds(&t.task, &eval_seeds, t.action_repeat)?;
             let spec = env.spec().clone();
             let dims = AgentDims {
@@ -126,7 +133,12 @@ mod sync {
                 action_high: spec.action_high.clone(),
             };
             let agent = Agent::new(&cfg, &dims, device_of(&cfg))?;
-            let replay = ReplayBuffer::new(cfg.td3.buffer_size, spec.obs_dim, spec.action_dim, replay_window(&cfg));
+            let replay = ReplayBuffer::new(
+                cfg.td3.buffer_size,
+                spec.obs_dim,
+                spec.action_dim,
+                replay_window(&cfg),
+            );
             let logger = RunLogger::new(&run)?;
             Ok(Self {
                 rng: ChaCha8Rng::seed_from_u64(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7),
@@ -167,7 +179,7 @@ mod sync {
             while self.env_step < t.env_steps {
                 let agent_steps = self.collect_episode()?;
                 evaluated_now = false;
-                if self.episode % t.eval_every_episodes as u64 == 0 {
+                if self.episode.is_multiple_of(t.eval_every_episodes as u64) {
                     self.evaluate()?;
                     evaluated_now = true;
                 }
@@ -186,7 +198,7 @@ mod sync {
                     }
                 }
                 let every = t.checkpoint_every_episodes as u64;
-                if every > 0 && self.episode % every == 0 {
+                if every > 0 && self.episode.is_multiple_of(every) {
                     self.checkpoint()?;
                 }
             }
@@ -301,9 +313,16 @@ mod sync {
             cols.extend(stats.into_iter().map(|(n, v)| (n.to_string(), v)));
             let refs: Vec<(&str, f64)> = cols.iter().map(|(n, v)| (n.as_str(), *v)).collect();
             self.logger.eval(self.env_step, &refs)?;
-            tracing::info!(env_step = row.env_step, episode = row.episode, return_mean = mean,
-                return_std = std, rank_pct_1e_3 = row.diagnostics.as_ref().map(|d| d.rank_pct(2)),
-                updates = self.agent.updates(), wall_s = self.started.elapsed().as_secs_f64(), "eval");
+            tracing::info!(
+                env_step = row.env_step,
+                episode = row.episode,
+                return_mean = mean,
+                return_std = std,
+                rank_pct_1e_3 = row.diagnostics.as_ref().map(|d| d.rank_pct(2)),
+                updates = self.agent.updates(),
+                wall_s = self.started.elapsed().as_secs_f64(),
+                "eval"
+            );
             self.evals.push(row);
             Ok(())
         }
@@ -319,7 +338,12 @@ mod sync {
 
         fn checkpoint(&mut self) -> Result<()> {
             let extra = serde_json::json!({ "env_step": self.env_step, "episode": self.episode });
-            let path = crate::checkpoint::save(&self.run.checkpoints_dir(), &mut self.agent, &extra, None)?;
+            let path = crate::checkpoint::save(
+                &self.run.checkpoints_dir(),
+                &mut self.agent,
+                &extra,
+                None,
+            )?;
             tracing::debug!(path = %path.display(), "checkpoint");
             Ok(())
         }

@@ -11,6 +11,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{nn, Device, Kind, Tensor};
 
+/// libtorch's RNG is global and the tests of this file run on parallel threads: each
+/// test holds this lock so that agents built "with the same seed" really get the same
+/// weights and noise.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn lock() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn small_cfg() -> Config {
     let mut c = Config::default();
     c.encoder.latent_dim = 32;
@@ -22,7 +31,12 @@ fn small_cfg() -> Config {
 }
 
 fn dims() -> AgentDims {
-    AgentDims { obs_dim: 7, action_dim: 3, action_low: vec![-1.0, -2.0, 0.0], action_high: vec![1.0, 2.0, 1.0] }
+    AgentDims {
+        obs_dim: 7,
+        action_dim: 3,
+        action_low: vec![-1.0, -2.0, 0.0],
+        action_high: vec![1.0, 2.0, 1.0],
+    }
 }
 
 /// A replay with a few synthetic episodes of 50 steps (some ending early by termination).
@@ -38,7 +52,8 @@ fn replay(cfg: &Config) -> ReplayBuffer {
             let a: Vec<f32> = (0..d.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
             o = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
             let end = t + 1 == len;
-            r.push(ep % 2, &a, rng.random_range(0.0..1.0), &o, end && ep == 3, end && ep != 3).unwrap();
+            r.push(ep % 2, &a, rng.random_range(0.0..1.0), &o, end && ep == 3, end && ep != 3)
+                .unwrap();
         }
     }
     r
@@ -72,11 +87,13 @@ fn same_updates(cfg: &Config) {
 
 #[test]
 fn optimised_update_equals_reference_paper_config() {
+    let _guard = lock();
     same_updates(&small_cfg());
 }
 
 #[test]
 fn optimised_update_equals_reference_ablations() {
+    let _guard = lock();
     let mut c = small_cfg();
     c.td3.n_step = 3;
     c.td3.num_critics = 3;
@@ -94,7 +111,8 @@ fn optimised_update_equals_reference_ablations() {
 }
 
 fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
-    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+    let mut v: Vec<(String, Tensor)> =
+        vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -105,6 +123,7 @@ fn store<'a>(a: &'a Agent, role: &str) -> &'a nn::VarStore {
 
 #[test]
 fn polyak_moves_target_by_exactly_tau() {
+    let _guard = lock();
     let online = nn::VarStore::new(Device::Cpu);
     let target = nn::VarStore::new(Device::Cpu);
     let o = online.root().randn_standard("w", &[5]);
@@ -117,6 +136,7 @@ fn polyak_moves_target_by_exactly_tau() {
 
 #[test]
 fn momentum_encoder_moves_by_tau_each_update() {
+    let _guard = lock();
     let cfg = small_cfg();
     let r = replay(&cfg);
     let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
@@ -139,6 +159,7 @@ fn momentum_encoder_moves_by_tau_each_update() {
 
 #[test]
 fn actor_and_td3_targets_update_every_second_step() {
+    let _guard = lock();
     let cfg = small_cfg();
     assert_eq!(cfg.td3.actor_update_freq, 2);
     let r = replay(&cfg);
@@ -155,13 +176,18 @@ fn actor_and_td3_targets_update_every_second_step() {
         let even = step % 2 == 0;
         assert_eq!(s.actor_loss.is_some(), even, "update {step}");
         assert_eq!(changed(&actor, "actor"), even, "actor at update {step}");
-        assert_eq!(changed(&critic_target, "critic_target"), even, "critic target at update {step}");
+        assert_eq!(
+            changed(&critic_target, "critic_target"),
+            even,
+            "critic target at update {step}"
+        );
         assert!(changed(&critic, "critic"), "the critic updates every step ({step})");
     }
 }
 
 #[test]
 fn consistency_loss_ignores_observations_after_the_end() {
+    let _guard = lock();
     let cfg = small_cfg();
     let a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     let (b, l) = (16i64, cfg.encoder.horizon as i64);
@@ -201,6 +227,7 @@ fn consistency_loss_ignores_observations_after_the_end() {
 
 #[test]
 fn fsq_latent_has_full_rank_at_initialisation() {
+    let _guard = lock();
     let mut cfg = small_cfg();
     cfg.encoder.latent_dim = 128; // 256 latent entries
     let a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
@@ -214,6 +241,7 @@ fn fsq_latent_has_full_rank_at_initialisation() {
 
 #[test]
 fn checkpoint_round_trip_restores_networks_and_optimisers() {
+    let _guard = lock();
     let cfg = small_cfg();
     let r = replay(&cfg);
     let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
@@ -244,7 +272,8 @@ fn checkpoint_round_trip_restores_networks_and_optimisers() {
     // Acting weights load into an actor-side ActingPolicy by name.
     let mut vs = nn::VarStore::new(Device::Cpu);
     let d = dims();
-    let pi = iqrl_common::nets::ActingPolicy::new(&vs.root(), &cfg, 7, 3, &d.action_low, &d.action_high);
+    let pi =
+        iqrl_common::nets::ActingPolicy::new(&vs.root(), &cfg, 7, 3, &d.action_low, &d.action_high);
     iqrl_common::weights::decode_into(&mut vs, &a.acting_weights().unwrap()).unwrap();
     let obs = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
     assert!(pi.act(&obs, 0.0).allclose(&a.act_tensor(&obs, 0.0), 1e-6, 1e-6, false));

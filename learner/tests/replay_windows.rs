@@ -16,8 +16,15 @@ fn episode(r: &mut ReplayBuffer, stream: u64, terminated: bool) {
     r.begin_episode(stream, &o(stream, 0)).unwrap();
     for t in 0..4 {
         let last = t == 3;
-        r.push(stream, &[t as f32 / 10.0], (t + 1) as f32, &o(stream, t + 1), last && terminated, last && !terminated)
-            .unwrap();
+        r.push(
+            stream,
+            &[t as f32 / 10.0],
+            (t + 1) as f32,
+            &o(stream, t + 1),
+            last && terminated,
+            last && !terminated,
+        )
+        .unwrap();
     }
 }
 
@@ -54,7 +61,15 @@ fn check_windows(terminated: bool) {
     for t in 0..4 {
         for s in [1u64, 2] {
             let last = t == 3;
-            r.push(s, &[0.0], (t + 1) as f32, &o(s, t + 1), last && terminated, last && !terminated).unwrap();
+            r.push(
+                s,
+                &[0.0],
+                (t + 1) as f32,
+                &o(s, t + 1),
+                last && terminated,
+                last && !terminated,
+            )
+            .unwrap();
         }
     }
     // 2 episodes x (4 transitions + 5 observations): each observation stored once.

@@ -70,6 +70,8 @@ pub struct ActorArgs {
 
 /// Runs the command.
 pub fn run(a: ActorArgs) -> anyhow::Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    super::local::watch_signals(stop.clone());
     let opts = ClientOptions {
         url: a.learner.clone(),
         token: super::learner::read_token(a.token_file.as_deref())?,
@@ -81,6 +83,7 @@ pub fn run(a: ActorArgs) -> anyhow::Result<()> {
         give_up_after: Duration::from_secs(a.give_up_after),
         window: a.window,
         chaos_reconnect_every: a.chaos_reconnect_every,
+        interrupt: stop.clone(),
     };
     // One thread for the policy: the machine's cores belong to the envs and the learner.
     tch::set_num_threads(1);
@@ -110,11 +113,10 @@ pub fn run(a: ActorArgs) -> anyhow::Result<()> {
     let cfg = iqrl_common::Config::from_toml_str(&reply.config_toml)
         .context("the learner sent a config this actor cannot read")?;
     tracing::info!(actor = reply.actor_id, role = ?a.role, envs = num_envs, "registered");
-    let stop = Arc::new(AtomicBool::new(false));
-    super::local::watch_signals(stop.clone());
     let summary = match a.role {
         Role::Train => {
-            let w = WorkerOptions { chunk_steps: a.chunk_steps.max(1), max_env_steps: a.max_env_steps };
+            let w =
+                WorkerOptions { chunk_steps: a.chunk_steps.max(1), max_env_steps: a.max_env_steps };
             worker::train(&link, &reply, &cfg, &w, &stop)?
         }
         Role::Eval => worker::eval(&link, &reply, &cfg, &stop)?,

@@ -64,6 +64,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         None => None,
     };
     let loaded = LoadedPolicy::load(&a.run_dir, a.checkpoint, a.task.as_deref())?;
+    crate::logfile::attach(&iqrl_common::rundir::RunDir::open(&a.run_dir)?.log_path("eval"))?;
+    tracing::info!(checkpoint = %loaded.checkpoint.display(), episodes = a.episodes, "eval");
     let t = &loaded.cfg.train;
     let seeds: Vec<u64> =
         (0..a.episodes as u64).map(|i| env_seed(t.seed, EVAL_ACTOR_ID, i)).collect();
@@ -101,6 +103,13 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         t.task,
         loaded.env_step,
         loaded.checkpoint.display()
+    );
+    tracing::info!(
+        return_mean = mean,
+        return_std = std,
+        episodes = k,
+        env_step = loaded.env_step,
+        "eval done"
     );
     let per: Vec<String> = returns.iter().map(|r| format!("{r:.1}")).collect();
     println!("episode returns: {}", per.join(" "));

@@ -1,6 +1,4 @@
 // DEPLOY needs: grpc.health.v1 served without the bearer-token check (or a plaintext health-only --health-listen ADDR): Kubernetes' native grpc probe can send neither metadata nor TLS, so with --token-file the learner pod never becomes Ready (deploy/k8s/base/learner-statefulset.yaml).
-// DEPLOY needs: `--resume RUN_DIR` of a run that has config.toml but no checkpoint yet (preempted or pod killed before the first one) should start that run from zero in RUN_DIR instead of failing (deploy/bin/learner-start always passes --resume once config.toml exists).
-// DEPLOY found (20:45, binary built 20:38): a run cancelled at 10000 of 16000 env steps, then `--resume`d, logs "run done" at once and exits 1 with "replay: nothing to sample yet" (backend restores only service.json: no networks, empty replay). Repro: cargo test --release --test deploy slurm_cancelled_run_resumes_from_its_checkpoint
 //! `iqrl learner`: the gRPC learner service. Parses flags, builds (or resumes) the agent
 //! and its replay buffer, starts the learner thread, binds, and serves until the
 //! env-step budget is spent or SIGINT/SIGTERM; either way the learner thread writes a
@@ -87,7 +85,8 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     };
     let spec = iqrl_actor::env::probe(&cfg.train.task, cfg.train.action_repeat)
         .with_context(|| format!("reading the spec of {}", cfg.train.task))?;
-    let (backend, state) = iqrl_learner::service::backend::AgentBackend::open(&cfg, &spec, &run, resumed)?;
+    let (backend, state) =
+        iqrl_learner::service::backend::AgentBackend::open(&cfg, &spec, &run, resumed)?;
     let security = Security {
         token: read_token(a.token_file.as_deref())?,
         tls: match (&a.tls_cert, &a.tls_key) {
@@ -104,7 +103,8 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
         action_repeat: cfg.train.action_repeat,
     };
     tracing::info!(run = %run.root().display(), task = %cfg.train.task, resumed, "learner starting");
-    serve(a, cfg, run, backend, state, shape, security)
+    let episode_steps = spec.episode_agent_steps.min(1 << 20) as u64;
+    serve(a, cfg, run, backend, state, Served { shape, security, episode_steps })
 }
 
 fn read(p: &std::path::Path) -> anyhow::Result<Vec<u8>> {
@@ -119,16 +119,26 @@ pub fn read_token(path: Option<&std::path::Path>) -> anyhow::Result<Option<Strin
     Ok(Some(t))
 }
 
-/// Starts the learner thread and serves; shared with `iqrl bench ingest`.
+/// What is served and to whom.
+pub struct Served {
+    /// The task the chunks are checked against.
+    pub shape: TaskShape,
+    /// Token and TLS.
+    pub security: Security,
+    /// Agent steps of one episode (the rate limiter's first round).
+    pub episode_steps: u64,
+}
+
+/// Starts the learner thread and serves until done or a signal.
 pub fn serve<B: Backend>(
     a: LearnerArgs,
     cfg: iqrl_common::Config,
     run: RunDir,
     backend: B,
     state: Option<ServiceState>,
-    shape: TaskShape,
-    security: Security,
+    served: Served,
 ) -> anyhow::Result<()> {
+    let Served { shape, security, episode_steps } = served;
     let logger = Arc::new(iqrl_learner::metrics::RunLogger::new(&run)?);
     let reported_version = Arc::new(AtomicU64::new(0));
     let eval_sink: service::grpc::EvalSink = {
@@ -143,7 +153,13 @@ pub fn serve<B: Backend>(
         })
     };
     let settings = CoreSettings {
-        limiter: RateLimiter::new(cfg.train.utd, cfg.train.random_episodes as u64, a.tolerance_steps),
+        limiter: RateLimiter::new(
+            cfg.train.utd,
+            cfg.train.random_episodes as u64,
+            a.tolerance_steps,
+            // The sync trainer's first round: the last random episode's steps.
+            if cfg.train.random_episodes > 0 { episode_steps } else { 0 },
+        ),
         action_repeat: cfg.train.action_repeat,
         env_step_budget: cfg.train.env_steps,
         publish_every_updates: a.publish_every_updates,
@@ -180,10 +196,7 @@ pub fn serve<B: Backend>(
         .spawn(move || core.run(cmd_rx))
         .context("starting the learner thread")?;
     let service = LearnerService::new(cmd_tx.clone(), pub_rx.clone(), shape, eval_sink);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result: anyhow::Result<()> = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.listen)
             .await
@@ -206,7 +219,8 @@ pub fn serve<B: Backend>(
         server.await.context("serving")?;
         Ok(())
     });
-    let state = core_thread.join().map_err(|_| anyhow::anyhow!("the learner thread panicked"))??;
+    let state =
+        core_thread.join().map_err(|_| anyhow::anyhow!("the learner thread panicked"))??;
     rt.shutdown_timeout(Duration::from_secs(2));
     result?;
     tracing::info!(

@@ -22,11 +22,15 @@ pub const DEFAULT_ENV_STEPS: u64 = 40_000;
 /// Settings of a bare `iqrl local`: smaller networks than the paper's so the 2-core
 /// CPU does the update budget in time (`--task` without these flags runs the paper's).
 pub const DEFAULT_QUICK_SETS: &[&str] = &[
-    "td3.mlp_dims=[256, 256]",
-    "encoder.dynamics_mlp_dims=[256, 256]",
-    "encoder.latent_dim=128",
-    "train.random_episodes=4",
-    "explore.decay_episodes=20",
+    "td3.mlp_dims=[128, 128]",
+    "encoder.dynamics_mlp_dims=[128, 128]",
+    "encoder.mlp_dims=[128]",
+    "encoder.latent_dim=64",
+    "td3.batch_size=128",
+    "train.random_episodes=2",
+    "explore.decay_episodes=8",
+    "train.eval_every_episodes=5",
+    "system.torch_threads=1",
 ];
 
 /// Flags of this command.
@@ -108,7 +112,11 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     watch_signals(stop.clone());
     let addr = wait_for_addr(&addr_file, &mut procs[0], &stop)?;
     let url = format!("http://{addr}");
-    println!("learner listening on {url}; starting {} actor(s) and {} evaluator", a.actors, if a.no_eval { 0 } else { 1 });
+    println!(
+        "learner listening on {url}; starting {} actor(s) and {} evaluator",
+        a.actors,
+        if a.no_eval { 0 } else { 1 }
+    );
     for i in 0..a.actors {
         let mut c = Command::new(&exe);
         c.args(["actor", "--learner", &url, "--role", "train", "--envs", &a.envs.to_string()]);
@@ -164,7 +172,10 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
                         let _ = p.child.wait();
                     }
                 }
-                println!("{}", progress_line(&status_path, &eval_csv, env_steps, started.elapsed()));
+                println!(
+                    "{}",
+                    progress_line(&status_path, &eval_csv, env_steps, started.elapsed())
+                );
                 anyhow::ensure!(
                     st.success() || signalled,
                     "the learner failed ({st}); see {}",
@@ -205,7 +216,9 @@ fn wait_for_addr(file: &Path, learner: &mut Proc, stop: &AtomicBool) -> anyhow::
             }
         }
         if let Some(st) = learner.child.try_wait()? {
-            anyhow::bail!("the learner exited ({st}) before listening; see its log in logs/learner.log");
+            anyhow::bail!(
+                "the learner exited ({st}) before listening; see its log in logs/learner.log"
+            );
         }
         if stop.load(Ordering::SeqCst) || Instant::now() > end {
             terminate(&learner.child);
@@ -229,7 +242,11 @@ fn progress_line(status: &Path, eval_csv: &Path, budget: Option<u64>, t: Duratio
         .filter(|l| !l.starts_with("env_step"))
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            format!("eval return {} at {} steps", f.get(2).unwrap_or(&"?"), f.first().unwrap_or(&"?"))
+            format!(
+                "eval return {} at {} steps",
+                f.get(2).unwrap_or(&"?"),
+                f.first().unwrap_or(&"?")
+            )
         })
         .unwrap_or_else(|| "no evaluation yet".into());
     format!(

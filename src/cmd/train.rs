@@ -29,7 +29,10 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         extra.push(Override { key: "train.seed".into(), value: toml::Value::Integer(s as i64) });
     }
     if let Some(n) = a.env_steps {
-        extra.push(Override { key: "train.env_steps".into(), value: toml::Value::Integer(n as i64) });
+        extra.push(Override {
+            key: "train.env_steps".into(),
+            value: toml::Value::Integer(n as i64),
+        });
     }
     let cfg = a.config.resolve(&extra)?;
     let run = RunDir::create(&cfg, a.run_dir.as_deref())?;

@@ -182,7 +182,11 @@ pub fn wait_status(
         if pred(&s) {
             return s;
         }
-        assert!(Instant::now() < end, "timed out waiting for {what}; status {s}\n{}", learner.log_tail());
+        assert!(
+            Instant::now() < end,
+            "timed out waiting for {what}; status {s}\n{}",
+            learner.log_tail()
+        );
         std::thread::sleep(Duration::from_millis(250));
     }
 }
@@ -195,4 +199,11 @@ pub fn st(s: &serde_json::Value, key: &str) -> u64 {
 /// Stored transitions of actor `id`.
 pub fn stored_of(s: &serde_json::Value, id: u64) -> u64 {
     s["state"]["actors"][id.to_string()]["stored"].as_u64().unwrap_or(0)
+}
+
+/// Updates the rate limiter owes at UTD 1 for the stored steps: the sync trainer's
+/// count, one episode (500 agent steps) at the learning start plus one per step after.
+pub fn utd_target(s: &serde_json::Value) -> u64 {
+    let s0 = s["state"]["learning_start_steps"].as_u64().expect("learning started");
+    st(s, "agent_steps") - s0 + 500
 }

@@ -27,7 +27,7 @@ pub fn run_python(script: &str, args: &[&std::ffi::OsStr]) -> String {
 /// Reads every record of the one event file in a directory strictly (TFRecord CRCs
 /// checked by tensorboard's reader, each record parsed as an `Event`), then loads the
 /// directory with `EventAccumulator`. Prints JSON: `file_version`, `records`, and
-/// `scalars: {tag: [[step, value], ...]}`.
+/// `scalars: {tag: [[step, value or null for NaN], ...]}`.
 pub const TB_READER: &str = r#"
 import json, sys, glob
 from tensorboard.compat.tensorflow_stub import pywrap_tensorflow as pw
@@ -48,7 +48,9 @@ while True:
     events.append(event_pb2.Event.FromString(reader.record()))
 ea = EventAccumulator(d, size_guidance={"scalars": 0})
 ea.Reload()
-out = {t: [[s.step, s.value] for s in ea.Scalars(t)] for t in ea.Tags()["scalars"]}
+# NaN (e.g. a loss before the first update) as null: JSON has no NaN.
+out = {t: [[s.step, s.value if s.value == s.value else None] for s in ea.Scalars(t)]
+       for t in ea.Tags()["scalars"]}
 print(json.dumps({"file_version": events[0].file_version, "records": len(events), "scalars": out}))
 "#;
 

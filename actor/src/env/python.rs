@@ -104,7 +104,10 @@ fn start() -> std::result::Result<Py<PyModule>, String> {
         let helper =
             PyModule::from_code(py, &cstring(HELPER_SRC), c"dmc_helper.py", c"iqrl_dmc_helper")
                 .map_err(|e| {
-                    setup_error("cannot import dm_control", &venv, &format_py_err(py, &e))
+                    // MUJOCO_GL picks dm_control's OpenGL backend at import time, so a
+                    // backend whose libraries are missing fails the import itself.
+                    let what = format!("cannot import dm_control with MUJOCO_GL={gl}");
+                    setup_error(&what, &venv, &format_py_err(py, &e))
                 })?;
         tracing::debug!(venv = %venv.display(), mujoco_gl = %gl, "embedded Python ready");
         Ok(helper.unbind())

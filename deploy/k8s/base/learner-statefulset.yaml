@@ -39,8 +39,9 @@ spec:
             - configMapRef:
                 name: iqrl-run
           env:
-            - name: IQRL_RUN_DIR
-              value: /runs/$(IQRL_RUN_NAME)
+            # The run directory is IQRL_RUNS/IQRL_RUN_NAME (run.env names it).
+            - name: IQRL_RUNS
+              value: /runs
             - name: IQRL_LISTEN
               value: 0.0.0.0:50051
             - name: IQRL_TOKEN_FILE
@@ -48,10 +49,12 @@ spec:
           ports:
             - name: grpc
               containerPort: 50051
-          # Ready = the grpc.health.v1 service answers SERVING.
+          # Ready = grpc.health.v1 answers SERVING for the learner's service (asked in
+          # plaintext and without the token: the kubelet can send neither).
           readinessProbe:
             grpc:
               port: 50051
+              service: iqrl.v1.Learner
             periodSeconds: 5
             failureThreshold: 3
           startupProbe:

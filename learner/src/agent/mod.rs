@@ -86,8 +86,17 @@ impl UpdateStats {
     /// The names of [`Self::values`] with NaN (for rows written before any update).
     pub fn nan_values() -> Vec<(&'static str, f64)> {
         [
-            "rep_loss", "rep_cosine", "critic_loss", "q_mean", "q_std", "q_min", "q_max",
-            "target_mean", "rep_grad_norm", "critic_grad_norm", "actor_loss",
+            "rep_loss",
+            "rep_cosine",
+            "critic_loss",
+            "q_mean",
+            "q_std",
+            "q_min",
+            "q_max",
+            "target_mean",
+            "rep_grad_norm",
+            "critic_grad_norm",
+            "actor_loss",
         ]
         .into_iter()
         .map(|n| (n, f64::NAN))
@@ -190,7 +199,13 @@ impl Agent {
                 dynamics: Dynamics::new(&(&root / "dynamics"), cfg, latent, act),
                 reward_head: e.reward_head.then(|| {
                     let dims = &e.dynamics_mlp_dims;
-                    Mlp::new(&(&root / "reward_head"), latent + act, dims, 1, LayerInit::TorchDefault)
+                    Mlp::new(
+                        &(&root / "reward_head"),
+                        latent + act,
+                        dims,
+                        1,
+                        LayerInit::TorchDefault,
+                    )
                 }),
                 projection: e.projection_head.then(|| {
                     let dims = &e.dynamics_mlp_dims[..1.min(e.dynamics_mlp_dims.len())];
@@ -379,7 +394,11 @@ impl Agent {
     /// (optimised path, or the straightforward one); `None` without an encoder.
     pub fn representation_loss(&self, batch: &Batch, reference: bool) -> Option<(Tensor, Tensor)> {
         let rep = self.rep.as_ref()?;
-        Some(if reference { self.rep_loss_reference(rep, batch) } else { self.rep_loss(rep, batch) })
+        Some(if reference {
+            self.rep_loss_reference(rep, batch)
+        } else {
+            self.rep_loss(rep, batch)
+        })
     }
 
     /// For `E > 2` critics, the two whose minimum is the target (drawn per update, as
@@ -468,7 +487,13 @@ impl Agent {
     }
 
     /// `y` of Eq. (6): n-step return + discount x min of the target critics.
-    fn td_target(&self, z_boot: &Tensor, batch: &Batch, noise: &Tensor, pair: &Option<Tensor>) -> Tensor {
+    fn td_target(
+        &self,
+        z_boot: &Tensor,
+        batch: &Batch,
+        noise: &Tensor,
+        pair: &Option<Tensor>,
+    ) -> Tensor {
         tch::no_grad(|| {
             let a = self.smoothed_target_action(z_boot, noise);
             let q = Self::min_over_pair(&self.critic_target.forward(z_boot, &a), pair);
@@ -515,7 +540,8 @@ impl Agent {
         } else {
             (self.td_target(&z_boot, batch, &noise, &pair), self.critic.forward(&z, &a0))
         };
-        let critic_loss = (&q - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
+        let critic_loss =
+            (&q - y.unsqueeze(0)).square().mean_dim(1, false, Kind::Float).sum(Kind::Float);
         self.critic_opt.zero_grad();
         critic_loss.backward();
         let critic_grad_norm = self.critic_opt.grad_norm();
@@ -524,13 +550,10 @@ impl Agent {
         let q_stats = [qd.mean(Kind::Float), qd.std(true), qd.min(), qd.max()];
 
         // 3. Actor, Eq. (7), every `actor_update_freq` updates; then the TD3 targets.
-        let actor_loss = (self.updates % self.cfg.td3.actor_update_freq as u64 == 0).then(|| {
+        let actor_loss = self.updates.is_multiple_of(self.cfg.td3.actor_update_freq as u64).then(|| {
             let a = self.actor.forward(&z);
-            let qa = if reference {
-                self.critic_reference(&z, &a)
-            } else {
-                self.critic.forward(&z, &a)
-            };
+            let qa =
+                if reference { self.critic_reference(&z, &a) } else { self.critic.forward(&z, &a) };
             let loss = -Self::min_over_pair(&qa, &pair).mean(Kind::Float);
             self.actor_opt.zero_grad();
             loss.backward();

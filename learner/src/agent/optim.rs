@@ -105,10 +105,14 @@ impl Adam {
                     let _ = p.g_mul_scalar_(1.0 - self.lr * self.weight_decay);
                 }
                 let _ = m.lerp_(&g, 1.0 - self.beta1);
-                let _ = v.g_mul_scalar_(self.beta2);
-                let _ = v.addcmul_(&(&g * (1.0 - self.beta2)), &g);
-                let denom = (v.sqrt() / bc2_sqrt) + self.eps;
-                let _ = p.addcdiv_(&(&*m * (-step_size)), &denom);
+                let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
+                // denom = (sqrt(v) / sqrt(bc2) + eps) / (-step_size), so that
+                // p += m / denom is p -= step_size * m / (sqrt(v) / sqrt(bc2) + eps).
+                let mut denom = v.sqrt();
+                let _ = denom.g_div_scalar_(bc2_sqrt);
+                let _ = denom.g_add_scalar_(self.eps);
+                let _ = denom.g_div_scalar_(-step_size);
+                let _ = p.addcdiv_(m, &denom);
             }
         });
     }
@@ -131,9 +135,14 @@ impl Adam {
     ) -> Result<(), String> {
         for (n, (m, v)) in self.names.iter().zip(self.m.iter_mut().zip(self.v.iter_mut())) {
             for (key, dst) in [(format!("m.{n}"), m), (format!("v.{n}"), v)] {
-                let src = tensors.get(&key).ok_or_else(|| format!("optimiser state `{key}` missing"))?;
+                let src =
+                    tensors.get(&key).ok_or_else(|| format!("optimiser state `{key}` missing"))?;
                 if src.size() != dst.size() {
-                    return Err(format!("optimiser state `{key}` has shape {:?}, want {:?}", src.size(), dst.size()));
+                    return Err(format!(
+                        "optimiser state `{key}` has shape {:?}, want {:?}",
+                        src.size(),
+                        dst.size()
+                    ));
                 }
                 tch::no_grad(|| dst.copy_(src));
             }

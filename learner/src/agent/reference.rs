@@ -13,7 +13,11 @@ use crate::replay::Batch;
 impl Agent {
     /// `L_rep`, Eq. (5), step by step: for h = 0..H-1,
     /// `gamma^h * mean_b(valid * cos(f(z_h + d(z_h, a_h)), f(e_bar(o_{h+1}))))`.
-    pub(super) fn rep_loss_reference(&self, rep: &Representation, batch: &Batch) -> (Tensor, Tensor) {
+    pub(super) fn rep_loss_reference(
+        &self,
+        rep: &Representation,
+        batch: &Batch,
+    ) -> (Tensor, Tensor) {
         let e = &self.cfg.encoder;
         let mut z = self.encoder.forward(&batch.obs.select(1, 0));
         let mut total = Tensor::zeros([], (Kind::Float, self.device));
@@ -40,9 +44,9 @@ impl Agent {
             if let Some(head) = &rep.reward_head {
                 let r = head.forward(&Tensor::cat(&[&z_in, &a], -1)).squeeze_dim(-1);
                 let se = (r - batch.reward.select(1, h)).square() * &valid;
-                total = total + se.mean(Kind::Float) * w;
+                total += se.mean(Kind::Float) * w;
             }
-            cos_sum = cos_sum + cos;
+            cos_sum += cos;
         }
         (total, cos_sum / e.horizon as f64)
     }

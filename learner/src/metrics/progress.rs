@@ -4,6 +4,7 @@
 //! `info` log line every `log_interval` (30 s by default).
 
 use std::io::{IsTerminal, Write};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 /// How the progress is shown.
@@ -17,9 +18,16 @@ pub enum ProgressMode {
     Quiet,
 }
 
-/// Tracks the run's counters and shows them.
+/// Tracks the run's counters and shows them. Methods take `&self` (a mutex inside) so
+/// that one progress can be shared, e.g. updated by a learner's update loop and told the
+/// eval return by the thread that receives evaluation reports.
 #[derive(Debug)]
 pub struct Progress {
+    state: Mutex<State>,
+}
+
+#[derive(Debug)]
+struct State {
     total_env_steps: u64,
     mode: ProgressMode,
     start: Instant,
@@ -55,6 +63,58 @@ impl Progress {
 
     /// With an explicit mode.
     pub fn with_mode(total_env_steps: u64, mode: ProgressMode) -> Self {
+        Self { state: Mutex::new(State::new(total_env_steps, mode)) }
+    }
+
+    /// Starts counting from these values (a resumed run) so the rates are not inflated.
+    pub fn resume_from(&self, env_steps: u64, updates: u64) {
+        self.lock().resume_from(env_steps, updates)
+    }
+
+    /// Records the mean return of the latest evaluation.
+    pub fn set_eval_return(&self, ret: f64) {
+        self.lock().last_eval = Some(ret);
+    }
+
+    /// Records the current totals (env steps collected, updates done) and shows the
+    /// line when it is due.
+    pub fn update(&self, env_steps: u64, updates: u64) {
+        self.lock().update(env_steps, updates)
+    }
+
+    /// Ends the live line (a newline) and logs the final state once.
+    pub fn finish(&self) {
+        self.lock().finish()
+    }
+
+    /// Smoothed environment steps per second (`None` before two samples).
+    pub fn env_steps_per_s(&self) -> Option<f64> {
+        self.lock().env_rate
+    }
+
+    /// Smoothed updates per second (`None` before two samples).
+    pub fn updates_per_s(&self) -> Option<f64> {
+        self.lock().update_rate
+    }
+
+    /// Time since this progress started.
+    pub fn elapsed(&self) -> Duration {
+        self.lock().start.elapsed()
+    }
+
+    /// The text of the line, e.g.
+    /// `env 120000/1000000 (12.0%) | eval 512.3 | 210 upd/s | 420 env/s | ETA 34m55s`.
+    pub fn line(&self) -> String {
+        self.lock().line()
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+impl State {
+    fn new(total_env_steps: u64, mode: ProgressMode) -> Self {
         let now = Instant::now();
         Self {
             total_env_steps,
@@ -71,20 +131,13 @@ impl Progress {
         }
     }
 
-    /// Starts counting from these values (a resumed run) so the rates are not inflated.
-    pub fn resume_from(&mut self, env_steps: u64, updates: u64) {
+    fn resume_from(&mut self, env_steps: u64, updates: u64) {
         self.env_steps = env_steps;
         self.updates = updates;
         self.prev = Sample { at: Instant::now(), env_steps, updates };
     }
 
-    /// Records the mean return of the latest evaluation.
-    pub fn set_eval_return(&mut self, ret: f64) {
-        self.last_eval = Some(ret);
-    }
-
-    /// Records the current totals and shows the line when it is due.
-    pub fn update(&mut self, env_steps: u64, updates: u64) {
+    fn update(&mut self, env_steps: u64, updates: u64) {
         self.env_steps = env_steps;
         self.updates = updates;
         let now = Instant::now();
@@ -101,8 +154,7 @@ impl Progress {
         }
     }
 
-    /// Ends the live line (a newline) and logs the final state once.
-    pub fn finish(&mut self) {
+    fn finish(&mut self) {
         self.refresh_rates(Instant::now());
         match self.mode {
             ProgressMode::Live => {
@@ -115,24 +167,7 @@ impl Progress {
         }
     }
 
-    /// Smoothed environment steps per second.
-    pub fn env_steps_per_s(&self) -> Option<f64> {
-        self.env_rate
-    }
-
-    /// Smoothed updates per second.
-    pub fn updates_per_s(&self) -> Option<f64> {
-        self.update_rate
-    }
-
-    /// Seconds since this progress started.
-    pub fn elapsed(&self) -> Duration {
-        self.start.elapsed()
-    }
-
-    /// The text of the line, e.g.
-    /// `env 120000/1000000 (12.0%) | eval 512.3 | 210 upd/s | 420 env/s | ETA 34m55s`.
-    pub fn line(&self) -> String {
+    fn line(&self) -> String {
         let pct = if self.total_env_steps > 0 {
             100.0 * self.env_steps as f64 / self.total_env_steps as f64
         } else {
@@ -200,7 +235,7 @@ impl Progress {
     }
 }
 
-impl Drop for Progress {
+impl Drop for State {
     fn drop(&mut self) {
         if self.drawn {
             eprintln!();
@@ -226,11 +261,11 @@ mod tests {
 
     #[test]
     fn line_shows_counts_rates_and_eta() {
-        let mut p = Progress::with_mode(1000, ProgressMode::Quiet);
+        let p = Progress::with_mode(1000, ProgressMode::Quiet);
         assert_eq!(p.line(), "env 0/1000 (0.0%) | eval - | - upd/s | - env/s | ETA -");
         std::thread::sleep(Duration::from_millis(50));
         p.update(500, 250);
-        p.refresh_rates(Instant::now());
+        p.lock().refresh_rates(Instant::now());
         p.set_eval_return(123.45);
         let line = p.line();
         assert!(line.starts_with("env 500/1000 (50.0%) | eval 123.5 | "), "{line}");

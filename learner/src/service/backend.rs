@@ -30,6 +30,10 @@ impl Backend for ReplayOnly {
         self.replay.push(stream, action, reward, next_obs, terminated, truncated)
     }
 
+    fn can_update(&self) -> bool {
+        true
+    }
+
     fn update(&mut self) -> crate::Result<Vec<(String, f64)>> {
         Ok(Vec::new())
     }
@@ -149,6 +153,10 @@ impl Backend for AgentBackend {
         self.replay.push(stream, action, reward, next_obs, terminated, truncated)
     }
 
+    fn can_update(&self) -> bool {
+        self.replay.sampleable() > 0
+    }
+
     fn update(&mut self) -> crate::Result<Vec<(String, f64)>> {
         let stats = self.agent.update(&self.replay)?;
         Ok(stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect())
@@ -159,7 +167,10 @@ impl Backend for AgentBackend {
     }
 
     fn noise_std(&self, episodes: u64) -> f64 {
-        crate::schedule::exploration_std(&self.explore, episodes.saturating_sub(self.random_episodes))
+        crate::schedule::exploration_std(
+            &self.explore,
+            episodes.saturating_sub(self.random_episodes),
+        )
     }
 
     fn checkpoint(&mut self, service: &str) -> crate::Result<()> {

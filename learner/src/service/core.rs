@@ -39,6 +39,8 @@ pub trait Backend: Send + 'static {
         terminated: bool,
         truncated: bool,
     ) -> crate::Result<()>;
+    /// Whether the replay holds enough to sample an update from.
+    fn can_update(&self) -> bool;
     /// One update of the agent; statistics to log as `(name, value)`.
     fn update(&mut self) -> crate::Result<Vec<(String, f64)>>;
     /// Encoder and actor as safetensors.
@@ -65,6 +67,9 @@ pub struct ServiceState {
     pub weights_version: u64,
     /// Env steps stored when that version was made.
     pub version_env_step: u64,
+    /// Agent steps stored when learning started (the rate limiter counts from there).
+    #[serde(default)]
+    pub learning_start_steps: Option<u64>,
     /// Transitions dropped because their stream had lost continuity.
     pub dropped_transitions: u64,
     /// Chunks received again after a reconnect and dropped as already stored.
@@ -106,6 +111,10 @@ pub struct Published {
     pub is_final: bool,
 }
 
+/// The answer to an insert: the acknowledged sequence number and counters, or `None`
+/// when the budget is spent and the chunk was not stored.
+pub type InsertReply = oneshot::Sender<Result<Option<(u64, Counters)>, Status>>;
+
 /// A request to the thread.
 #[derive(Debug)]
 pub enum Command {
@@ -126,9 +135,8 @@ pub enum Command {
     Insert {
         /// The chunk.
         chunk: TransitionChunk,
-        /// Answer: the acknowledged sequence number and counters, or `None` when the
-        /// budget is spent and the chunk was not stored.
-        reply: oneshot::Sender<Result<Option<(u64, Counters)>, Status>>,
+        /// Answer.
+        reply: InsertReply,
     },
     /// Write a checkpoint now and stop.
     Shutdown,
@@ -165,7 +173,7 @@ pub struct Core<B: Backend> {
     st: ServiceState,
     /// Streams (actor id, env index) whose episode is open.
     open: HashMap<(u64, u32), bool>,
-    held: VecDeque<(TransitionChunk, oneshot::Sender<Result<Option<(u64, Counters)>, Status>>)>,
+    held: VecDeque<(TransitionChunk, InsertReply)>,
     publish: watch::Sender<Published>,
     train_log: Option<TrainLog>,
     last_status: Instant,
@@ -206,6 +214,7 @@ impl<B: Backend> Core<B> {
             agent_steps: self.st.agent_steps,
             episodes: self.st.episodes,
             updates: self.st.updates,
+            start_steps: self.st.learning_start_steps,
         }
     }
 
@@ -276,24 +285,29 @@ impl<B: Backend> Core<B> {
                 let r = self.insert(chunk);
                 let _ = reply.send(r);
             }
-            // 3. One owed update.
-            if self.s.limiter.owed(&self.counts()) > 0 {
+            // 3. One owed update (once the replay can serve a batch).
+            if self.s.limiter.owed(&self.counts()) > 0 && self.backend.can_update() {
                 let stats = self.backend.update()?;
                 self.st.updates += 1;
-                if self.s.log_every_updates > 0 && self.st.updates % self.s.log_every_updates == 0
+                if self.s.log_every_updates > 0
+                    && self.st.updates.is_multiple_of(self.s.log_every_updates)
                 {
                     if let Some(log) = self.train_log.as_mut() {
                         log(self.st.env_steps, &stats);
                     }
                 }
-                if self.st.updates % self.s.publish_every_updates.max(1) == 0 {
+                if self.st.updates.is_multiple_of(self.s.publish_every_updates.max(1)) {
                     self.publish_weights()?;
                 }
             }
             let done = self.done() && self.s.limiter.owed(&self.counts()) == 0;
             if done && !was_done {
                 was_done = true;
-                tracing::info!(env_steps = self.st.env_steps, updates = self.st.updates, "budget spent");
+                tracing::info!(
+                    env_steps = self.st.env_steps,
+                    updates = self.st.updates,
+                    "budget spent"
+                );
                 self.publish_weights()?;
                 self.checkpoint()?;
             }
@@ -407,14 +421,16 @@ impl<B: Backend> Core<B> {
                     continue;
                 }
                 let (t, u) = (s.terminated[j], s.truncated[j]);
-                self.backend.push(
-                    stream,
-                    &s.actions[j * ad..(j + 1) * ad],
-                    s.rewards[j],
-                    &s.next_obs[j * od..(j + 1) * od],
-                    t,
-                    u,
-                ).map_err(internal)?;
+                self.backend
+                    .push(
+                        stream,
+                        &s.actions[j * ad..(j + 1) * ad],
+                        s.rewards[j],
+                        &s.next_obs[j * od..(j + 1) * od],
+                        t,
+                        u,
+                    )
+                    .map_err(internal)?;
                 stored += 1;
                 if t || u {
                     self.open.insert(key, false);
@@ -429,6 +445,15 @@ impl<B: Backend> Core<B> {
         self.st.agent_steps += stored;
         self.st.env_steps += stored * self.s.action_repeat as u64;
         self.st.episodes += episodes;
+        if self.st.learning_start_steps.is_none() && self.s.limiter.learning_started(&self.counts())
+        {
+            self.st.learning_start_steps = Some(self.st.agent_steps);
+            tracing::info!(
+                episodes = self.st.episodes,
+                agent_steps = self.st.agent_steps,
+                "learning starts"
+            );
+        }
         let acked = chunk.seq;
         if episodes > 0 {
             let c = self.counters();
@@ -460,7 +485,11 @@ impl<B: Backend> Core<B> {
         let json = serde_json::to_string(&self.st).expect("service state serialises");
         self.backend.checkpoint(&json)?;
         self.last_ckpt_episodes = self.st.episodes;
-        tracing::info!(episodes = self.st.episodes, env_steps = self.st.env_steps, "checkpoint written");
+        tracing::info!(
+            episodes = self.st.episodes,
+            env_steps = self.st.env_steps,
+            "checkpoint written"
+        );
         Ok(())
     }
 
@@ -482,8 +511,7 @@ impl<B: Backend> Core<B> {
         });
         // Written whole then renamed, so readers never see half a file.
         let tmp = path.with_extension("json.tmp");
-        if std::fs::write(&tmp, v.to_string()).and_then(|_| std::fs::rename(&tmp, path)).is_err()
-        {
+        if std::fs::write(&tmp, v.to_string()).and_then(|_| std::fs::rename(&tmp, path)).is_err() {
             tracing::warn!(path = %path.display(), "cannot write status file");
         }
     }

@@ -9,8 +9,8 @@ use std::sync::{mpsc, Arc};
 use futures::Stream;
 use iqrl_common::proto::learner_server::Learner;
 use iqrl_common::proto::{
-    Ack, EvalReply, EvalReport, HelloReply, HelloRequest, RegisterReply, RegisterRequest, Role, TransitionChunk,
-    WeightsRequest, WeightsUpdate,
+    Ack, EvalReply, EvalReport, HelloReply, HelloRequest, RegisterReply, RegisterRequest, Role,
+    TransitionChunk, WeightsRequest, WeightsUpdate,
 };
 use tokio::sync::{oneshot, watch};
 use tonic::{Request, Response, Status, Streaming};

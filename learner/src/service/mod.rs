@@ -90,7 +90,8 @@ pub async fn serve(
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(10)))
         .tcp_nodelay(true);
     if let Some((cert, key)) = &security.tls {
-        builder = builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;
+        builder =
+            builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;
     }
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     builder

@@ -4,7 +4,8 @@
 //!
 //! The fixed policy is a deterministic pattern in the action bounds (no network), so
 //! the ratio measures what the Rust layer adds to stepping. Rounds alternate between
-//! the two sides; the median of each is reported. Both sides also print a reward
+//! the two sides; the best round of each (the least disturbed by other processes on
+//! a shared machine) gives the ratio, and the medians are printed beside it. Both sides also print a reward
 //! checksum, which must agree (they step the same episodes).
 
 use std::path::PathBuf;
@@ -32,8 +33,8 @@ pub struct BenchEnvArgs {
     /// Env steps per agent step.
     #[arg(long, default_value_t = 2)]
     action_repeat: u32,
-    /// Alternating rounds of each side; medians are reported.
-    #[arg(long, default_value_t = 3)]
+    /// Alternating rounds of each side; the best of each gives the ratio.
+    #[arg(long, default_value_t = 5)]
     rounds: usize,
     /// Run seed the env seeds derive from.
     #[arg(long, default_value_t = 1)]
@@ -83,14 +84,16 @@ pub fn run(a: BenchEnvArgs) -> anyhow::Result<()> {
             "bench env round"
         );
     }
-    let (o, p) = (median(&ours), median(&plain));
+    let (o, p) = (best(&ours), best(&plain));
+    let (om, pm) = (median(&ours), median(&plain));
     let (oc, pc) = (ours[0].checksum, plain[0].checksum);
     let agree = (oc - pc).abs() <= 1e-6 * oc.abs().max(1.0);
     if a.json {
         let j = serde_json::json!({
             "task": task.name, "envs": a.envs, "steps": a.steps, "action_repeat": a.action_repeat,
             "rounds": a.rounds, "actor_agent_steps_per_s": o, "plain_agent_steps_per_s": p,
-            "ratio": o / p, "checksum_actor": oc, "checksum_plain": pc, "checksums_agree": agree,
+            "ratio": o / p, "actor_median_agent_steps_per_s": om,
+            "plain_median_agent_steps_per_s": pm, "ratio_of_medians": om / pm, "checksum_actor": oc, "checksum_plain": pc, "checksums_agree": agree,
         });
         println!("{j}");
     } else {
@@ -106,7 +109,11 @@ pub fn run(a: BenchEnvArgs) -> anyhow::Result<()> {
             "plain Python loop:    {p:>10.1} agent steps/s  ({:.1} env steps/s)",
             p * f64::from(a.action_repeat)
         );
-        println!("ratio actor/plain:    {:>10.3}", o / p);
+        println!(
+            "ratio actor/plain:    {:>10.3}  (best rounds; medians {om:.1} / {pm:.1} = {:.3})",
+            o / p,
+            om / pm
+        );
         println!(
             "reward checksums:     {oc:.6} / {pc:.6} ({})",
             if agree { "agree" } else { "DIFFER" }
@@ -167,6 +174,10 @@ fn plain_round(python: &PathBuf, script: &PathBuf, args: &[String]) -> anyhow::R
         agent_steps_per_s: num("agent_steps")? / num("elapsed_s")?,
         checksum: num("checksum")?,
     })
+}
+
+fn best(r: &[Round]) -> f64 {
+    r.iter().map(|x| x.agent_steps_per_s).fold(0.0, f64::max)
 }
 
 fn median(r: &[Round]) -> f64 {

@@ -68,8 +68,19 @@ impl Backend for Timed {
     fn begin_episode(&mut self, s: u64, o: &[f32]) -> iqrl_learner::Result<()> {
         self.replay.begin_episode(s, o)
     }
-    fn push(&mut self, s: u64, a: &[f32], r: f32, o: &[f32], t: bool, u: bool) -> iqrl_learner::Result<()> {
+    fn push(
+        &mut self,
+        s: u64,
+        a: &[f32],
+        r: f32,
+        o: &[f32],
+        t: bool,
+        u: bool,
+    ) -> iqrl_learner::Result<()> {
         self.replay.push(s, a, r, o, t, u)
+    }
+    fn can_update(&self) -> bool {
+        true
     }
     fn update(&mut self) -> iqrl_learner::Result<Vec<(String, f64)>> {
         Ok(Vec::new())
@@ -118,7 +129,7 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         action_repeat: 2,
     };
     let settings = CoreSettings {
-        limiter: RateLimiter::new(1.0, 0, 1_000_000),
+        limiter: RateLimiter::new(1.0, 0, 1_000_000, 0),
         action_repeat: 2,
         env_step_budget: u64::MAX,
         publish_every_updates: a.publish_every,
@@ -155,6 +166,7 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         give_up_after: Duration::from_secs(10),
         window: 4,
         chaos_reconnect_every: None,
+        interrupt: Default::default(),
     };
     // Weights subscriber: arrival time minus the time the version was made.
     let latencies = Arc::new(Mutex::new(Vec::<f64>::new()));
@@ -195,9 +207,8 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
             let (link, _) = Link::start(opts, req, true)?;
             let mut t = 0usize;
             while !stop.load(Ordering::Relaxed) {
-                let segments = (0..envs)
-                    .map(|e| synthetic_segment(e as u32, steps, t, od, ad, i))
-                    .collect();
+                let segments =
+                    (0..envs).map(|e| synthetic_segment(e as u32, steps, t, od, ad, i)).collect();
                 link.push(TransitionChunk { segments, ..Default::default() })?;
                 acked[i].store(link.acked().1, Ordering::SeqCst);
                 // Episodes of 500 agent steps, as dm_control's at action repeat 2.
@@ -239,7 +250,14 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn synthetic_segment(env: u32, n: usize, t: usize, od: usize, ad: usize, actor: usize) -> EnvSegment {
+fn synthetic_segment(
+    env: u32,
+    n: usize,
+    t: usize,
+    od: usize,
+    ad: usize,
+    actor: usize,
+) -> EnvSegment {
     let x = |k: usize| ((k * 31 + actor * 7) % 97) as f32 / 97.0;
     EnvSegment {
         env_index: env,

@@ -94,7 +94,8 @@ fn bench_one(cfg: &Config, obs: usize, act: usize, warmup: u64, n: u64) -> anyho
     };
     let device = iqrl_learner::train::device_of(cfg);
     let mut agent = Agent::new(cfg, &dims, device)?;
-    let mut replay = ReplayBuffer::new(cfg.td3.buffer_size.min(100_000), obs, act, replay_window(cfg));
+    let mut replay =
+        ReplayBuffer::new(cfg.td3.buffer_size.min(100_000), obs, act, replay_window(cfg));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut o: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
     for ep in 0..20u64 {

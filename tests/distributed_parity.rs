@@ -1,0 +1,51 @@
+//! Parity with the synchronous trainer: `iqrl local` with one actor and the rate
+//! limiter (UTD 1, updates counted like the synchronous trainer's) learns
+//! cartpole-balance within a small env-step budget, the same kind of outcome the
+//! synchronous learning test asserts: deterministic eval returns clearly above the
+//! untrained policy's, measured by the same run. Small networks (the bare `iqrl local`
+//! settings) keep it to about 7 minutes on 2 cores; `iqrl local` stops its children.
+
+use std::process::Command;
+
+#[test]
+fn local_with_one_actor_learns_cartpole_balance() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let sets = [
+        "td3.mlp_dims=[128, 128]",
+        "encoder.dynamics_mlp_dims=[128, 128]",
+        "encoder.mlp_dims=[128]",
+        "encoder.latent_dim=64",
+        "td3.batch_size=128",
+        "train.random_episodes=2",
+        "explore.decay_episodes=8",
+        "train.eval_every_episodes=4",
+        "system.torch_threads=1",
+        "system.device=\"cpu\"",
+    ];
+    let mut c = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    c.args(["local", "--task", "cartpole-balance", "--actors", "1", "--env-steps", "40000"]);
+    c.arg("--run-dir").arg(&run).args(["--progress-every", "30"]);
+    for s in sets {
+        c.args(["--set", s]);
+    }
+    let out = c.output().unwrap();
+    let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
+    assert!(out.status.success(), "{}\n{log}", String::from_utf8_lossy(&out.stdout));
+    let csv = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let rows: Vec<Vec<f64>> =
+        csv.lines().skip(1).map(|l| l.split(',').map(|x| x.parse().unwrap()).collect()).collect();
+    assert!(rows.len() >= 3, "{csv}");
+    let (first, last) = (rows[0][2], rows.last().unwrap()[2]);
+    // The final row is the final weights at the end of the budget.
+    assert!(rows.last().unwrap()[0] >= 40000.0, "{csv}");
+    // The untrained policy drops the pole early (about 270 of 1000 in our runs); in the
+    // second half of the budget the policy balances for most of the episode (a measured
+    // run: 756, 459, 773, 612), and the final weights are clearly better than the start.
+    let best_late = rows.iter().filter(|r| r[0] >= 20000.0).map(|r| r[2]).fold(0.0, f64::max);
+    assert!(best_late >= 600.0 && best_late >= first + 250.0, "no clear learning: {csv}");
+    assert!(last >= first + 150.0, "the final policy is not clearly better: {csv}");
+    // Every child stopped: nothing listens on the learner's address any more.
+    let addr = std::fs::read_to_string(run.join("learner.addr")).unwrap();
+    assert!(std::net::TcpStream::connect(addr.trim()).is_err(), "the learner still listens");
+}

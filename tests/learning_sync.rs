@@ -1,0 +1,137 @@
+//! The synchronous trainer end to end: the real `iqrl train` binary as a child process,
+//! real dm_control, real files.
+//!
+//! - Learning: cartpole-balance with reduced network sizes (latent 32 x 2, MLPs [128, 128],
+//!   batch 128), 2 random episodes, n-step 3 and the exploration decay over 10 episodes
+//!   reaches a mean deterministic eval return (5 episodes) above [`LEARN_THRESHOLD`] at
+//!   some evaluation after learning starts, within 16 000 env steps. Measured: 649 at
+//!   12 000 steps (seed 3; the untrained policy scores ~160-310); 4 min 42 s wall
+//!   (1 min 46 s CPU) on the shared 2-core VM under load 5-8.
+//! - The same seed gives the same eval.csv on CPU; the latent has full rank at the
+//!   start of training with FSQ (the row written before the first update).
+//! - The no-quantisation ablation runs and reports its rank (and no codebook).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// Eval return the learning test asks for (see the module docs).
+const LEARN_THRESHOLD: f64 = 500.0;
+
+const SMALL: &[&str] = &[
+    "encoder.latent_dim=32",
+    "encoder.mlp_dims=[128]",
+    "encoder.dynamics_mlp_dims=[128,128]",
+    "td3.mlp_dims=[128,128]",
+    "td3.batch_size=128",
+    "train.random_episodes=2",
+    "train.eval_every_episodes=2",
+    "train.eval_episodes=5",
+    "td3.n_step=3",
+    "explore.decay_episodes=10",
+    "train.checkpoint_every_episodes=0",
+    "system.device=cpu",
+];
+
+const TINY: &[&str] = &[
+    "encoder.latent_dim=16",
+    "encoder.mlp_dims=[32]",
+    "encoder.dynamics_mlp_dims=[32]",
+    "td3.mlp_dims=[32,32]",
+    "td3.batch_size=32",
+    "train.random_episodes=1",
+    "train.eval_every_episodes=1",
+    "train.eval_episodes=2",
+    "train.checkpoint_every_episodes=0",
+    "system.device=cpu",
+    "system.torch_threads=1",
+];
+
+fn train(dir: &Path, steps: u64, sets: &[&str], extra: &[&str]) -> Vec<Vec<(String, f64)>> {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["train", "--task", "cartpole-balance", "--seed", "3", "--env-steps"])
+        .arg(steps.to_string())
+        .arg("--run-dir")
+        .arg(dir);
+    for s in sets.iter().chain(extra) {
+        cmd.args(["--set", s]);
+    }
+    let out = cmd.output().expect("iqrl runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "iqrl train failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains(&format!("RUN_DIR {}", dir.display())), "{stdout}");
+    read_csv(&dir.join("eval.csv"))
+}
+
+fn read_csv(p: &Path) -> Vec<Vec<(String, f64)>> {
+    let text = std::fs::read_to_string(p).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(str::to_string).collect();
+    assert_eq!(&header[..4], ["env_step", "episode", "return_mean", "return_std"]);
+    lines
+        .map(|l| {
+            header.iter().cloned().zip(l.split(',').map(|v| v.parse::<f64>().unwrap())).collect()
+        })
+        .collect()
+}
+
+fn col(row: &[(String, f64)], name: &str) -> f64 {
+    row.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no column {name}")).1
+}
+
+fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let t = tempfile::tempdir().unwrap();
+    let p = t.path().join(name);
+    (t, p)
+}
+
+#[test]
+fn sync_trainer_learns_cartpole_balance() {
+    let (_t, dir) = tmp("learn");
+    let rows = train(&dir, 16_000, SMALL, &[]);
+    let last = rows.last().unwrap();
+    assert_eq!(col(last, "env_step"), 16_000.0);
+    let best_late = rows
+        .iter()
+        .filter(|r| col(r, "updates") > 0.0)
+        .map(|r| col(r, "return_mean"))
+        .fold(f64::MIN, f64::max);
+    let returns: Vec<f64> = rows.iter().map(|r| col(r, "return_mean")).collect();
+    assert!(best_late > LEARN_THRESHOLD, "eval returns {returns:?} never passed {LEARN_THRESHOLD}");
+    // The start-of-training row (before any update) has a full-rank FSQ latent.
+    let start =
+        rows.iter().find(|r| col(r, "updates") == 0.0 && col(r, "rank_full") > 0.0).unwrap();
+    assert_eq!(col(start, "rank_pct_1e-3"), 100.0, "{start:?}");
+    assert!(col(last, "active_codebook_pct_mean") > 0.0);
+}
+
+#[test]
+fn same_seed_same_eval_csv_and_no_quantisation_reports_rank() {
+    let (_a, d1) = tmp("a");
+    let (_b, d2) = tmp("b");
+    train(&d1, 3_000, TINY, &[]);
+    train(&d2, 3_000, TINY, &[]);
+    let (x, y) =
+        (std::fs::read(d1.join("eval.csv")).unwrap(), std::fs::read(d2.join("eval.csv")).unwrap());
+    assert!(x == y, "eval.csv differs between two runs of seed 3");
+    let rows = read_csv(&d1.join("eval.csv"));
+    // Evals after episodes 1 (start of training), 2, 3, and the final one after the
+    // updates that follow episode 3.
+    assert_eq!(rows.len(), 4);
+    assert_eq!(col(&rows[0], "updates"), 0.0);
+    assert_eq!(col(&rows[3], "updates"), 1500.0);
+    // Full rank at the start with FSQ (16 x 2 = 32 latent entries).
+    assert_eq!(col(&rows[0], "rank_full"), 32.0);
+    assert_eq!(col(&rows[0], "rank_1e-3"), 32.0);
+
+    let (_c, d3) = tmp("noquant");
+    let rows = train(&d3, 3_000, TINY, &["encoder.quantize=false"]);
+    for r in &rows {
+        assert!(col(r, "rank_1e-3") >= 1.0 && col(r, "rank_full") == 32.0, "{r:?}");
+        assert!(col(r, "active_codebook_pct_mean").is_nan(), "no codebook without FSQ");
+        assert!(col(r, "condition_number").is_finite());
+    }
+}
