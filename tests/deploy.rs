@@ -59,6 +59,12 @@ fn deploy_shell_scripts_and_dockerfiles_pass_static_checks() {
 }
 
 #[test]
+fn k8s_readiness_probe_gets_serving_without_the_token() {
+    let work = workdir("k8s-probe");
+    run_script("k8s-probe", &[env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);
+}
+
+#[test]
 fn learner_start_resumes_or_starts_over_by_what_the_run_dir_holds() {
     let work = workdir("learner-restart");
     run_script("learner-restart", &[env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);

@@ -210,7 +210,8 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         let e = acks.message().await.unwrap_err();
         assert!(e.message().starts_with("segments[0].next_obs"), "{}", e.message());
 
-        // The standard health service answers (with the token).
+        // The standard health service answers without the token (Kubernetes' probe
+        // sends none) and says no more than SERVING.
         let channel = tonic::transport::Endpoint::from_shared(url.clone())
             .unwrap()
             .tls_config(
@@ -225,22 +226,17 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
             .await
             .unwrap();
         let mut h = tonic_health::pb::health_client::HealthClient::new(channel);
-        let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest {
-            service: "iqrl.v1.Learner".into(),
-        });
-        req.metadata_mut().insert("authorization", "Bearer correct-horse-battery".parse().unwrap());
-        let r = h.check(req).await.unwrap().into_inner();
+        let r = h
+            .check(tonic::Request::new(tonic_health::pb::HealthCheckRequest {
+                service: "iqrl.v1.Learner".into(),
+            }))
+            .await
+            .unwrap()
+            .into_inner();
         assert_eq!(
             r.status,
             tonic_health::pb::health_check_response::ServingStatus::Serving as i32
         );
-        let e = h
-            .check(tonic::Request::new(tonic_health::pb::HealthCheckRequest {
-                service: String::new(),
-            }))
-            .await
-            .unwrap_err();
-        assert_eq!(e.code(), Code::Unauthenticated);
         id
     });
 

@@ -10,7 +10,7 @@
 //! - [`metrics`]: CSV and TensorBoard writers of a run directory.
 //! - [`service`]: the gRPC learner service (ingest, weights, evaluation reports).
 //! - [`rate_limit`]: keeps updates per inserted agent step at the configured UTD.
-//! - [`error`]: [`LearnerError`].
+//! - [`error`]: the crate's error type, [`LearnerError`].
 
 pub mod agent;
 pub mod checkpoint;

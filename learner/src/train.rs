@@ -28,7 +28,7 @@ use iqrl_common::rundir::RunDir;
 use crate::agent::{replay_window, Agent, AgentDims, UpdateStats};
 use crate::diagnostics::{latent_diagnostics, LatentDiagnostics};
 use crate::error::{LearnerError, Result};
-use crate::metrics::RunLogger;
+use crate::metrics::{Progress, RunLogger};
 use crate::replay::ReplayBuffer;
 use crate::schedule::exploration_std;
 
@@ -110,6 +110,8 @@ mod sync {
         last_stats: Option<UpdateStats>,
         evals: Vec<EvalRow>,
         started: Instant,
+        /// The live progress line (a log line every 30 s when stderr is no terminal).
+        progress: Progress,
     }
 
     impl SyncTrainer {
@@ -140,6 +142,7 @@ mod sync {
                 replay_window(&cfg),
             );
             let logger = RunLogger::new(&run)?;
+            let progress = Progress::new(t.env_steps);
             Ok(Self {
                 rng: ChaCha8Rng::seed_from_u64(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7),
                 cfg,
@@ -154,6 +157,7 @@ mod sync {
                 last_stats: None,
                 evals: Vec::new(),
                 started: Instant::now(),
+                progress,
             })
         }
 
@@ -192,11 +196,13 @@ mod sync {
                             self.log_train(&stats)?;
                         }
                         self.last_stats = Some(stats);
+                        self.progress.update(self.env_step, self.agent.updates());
                     }
                     if n > 0 {
                         evaluated_now = false;
                     }
                 }
+                self.progress.update(self.env_step, self.agent.updates());
                 let every = t.checkpoint_every_episodes as u64;
                 if every > 0 && self.episode.is_multiple_of(every) {
                     self.checkpoint()?;
@@ -206,6 +212,7 @@ mod sync {
                 self.evaluate()?;
             }
             self.checkpoint()?;
+            self.progress.finish();
             Ok(self.evals.clone())
         }
 
@@ -313,6 +320,7 @@ mod sync {
             cols.extend(stats.into_iter().map(|(n, v)| (n.to_string(), v)));
             let refs: Vec<(&str, f64)> = cols.iter().map(|(n, v)| (n.as_str(), *v)).collect();
             self.logger.eval(self.env_step, &refs)?;
+            self.progress.set_eval_return(mean);
             tracing::info!(
                 env_step = row.env_step,
                 episode = row.episode,

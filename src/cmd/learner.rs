@@ -1,4 +1,3 @@
-// DEPLOY needs: grpc.health.v1 served without the bearer-token check (or a plaintext health-only --health-listen ADDR): Kubernetes' native grpc probe can send neither metadata nor TLS, so with --token-file the learner pod never becomes Ready (deploy/k8s/base/learner-statefulset.yaml).
 //! `iqrl learner`: the gRPC learner service. Parses flags, builds (or resumes) the agent
 //! and its replay buffer, starts the learner thread, binds, and serves until the
 //! env-step budget is spent or SIGINT/SIGTERM; either way the learner thread writes a

@@ -550,19 +550,23 @@ impl Agent {
         let q_stats = [qd.mean(Kind::Float), qd.std(true), qd.min(), qd.max()];
 
         // 3. Actor, Eq. (7), every `actor_update_freq` updates; then the TD3 targets.
-        let actor_loss = self.updates.is_multiple_of(self.cfg.td3.actor_update_freq as u64).then(|| {
-            let a = self.actor.forward(&z);
-            let qa =
-                if reference { self.critic_reference(&z, &a) } else { self.critic.forward(&z, &a) };
-            let loss = -Self::min_over_pair(&qa, &pair).mean(Kind::Float);
-            self.actor_opt.zero_grad();
-            loss.backward();
-            self.actor_opt.step();
-            let tau = self.cfg.td3.tau;
-            polyak(&self.actor_target_vs, &self.actor_vs, tau);
-            polyak(&self.critic_target_vs, &self.critic_vs, tau);
-            loss.detach()
-        });
+        let actor_loss =
+            self.updates.is_multiple_of(self.cfg.td3.actor_update_freq as u64).then(|| {
+                let a = self.actor.forward(&z);
+                let qa = if reference {
+                    self.critic_reference(&z, &a)
+                } else {
+                    self.critic.forward(&z, &a)
+                };
+                let loss = -Self::min_over_pair(&qa, &pair).mean(Kind::Float);
+                self.actor_opt.zero_grad();
+                loss.backward();
+                self.actor_opt.step();
+                let tau = self.cfg.td3.tau;
+                polyak(&self.actor_target_vs, &self.actor_vs, tau);
+                polyak(&self.critic_target_vs, &self.critic_vs, tau);
+                loss.detach()
+            });
         UpdateStats {
             updates: self.updates,
             rep_loss,

@@ -35,7 +35,9 @@ pub struct Security {
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
 }
 
-/// The bearer-token check every RPC (health included) passes first.
+/// The bearer-token check every learner RPC passes first. The standard health service
+/// is exempt: it tells only whether the learner is serving, and Kubernetes' native gRPC
+/// probe can send no metadata (deploy/k8s/base/learner-statefulset.yaml).
 #[derive(Clone)]
 pub struct TokenCheck {
     expected: Option<Arc<Vec<u8>>>,
@@ -95,7 +97,7 @@ pub async fn serve(
     }
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     builder
-        .add_service(InterceptedService::new(health_service, check.clone()))
+        .add_service(health_service)
         .add_service(InterceptedService::new(learner, check))
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await

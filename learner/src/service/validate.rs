@@ -169,9 +169,12 @@ mod tests {
         chunk(&good(), &shape(), 1).unwrap();
     }
 
+    /// A way to spoil a good segment, and the field the refusal must name.
+    type Fault = (Box<dyn Fn(&mut EnvSegment)>, &'static str);
+
     #[test]
     fn each_fault_names_its_field() {
-        let cases: Vec<(Box<dyn Fn(&mut EnvSegment)>, &str)> = vec![
+        let cases: Vec<Fault> = vec![
             (Box::new(|s| s.next_obs.push(0.0)), "segments[0].next_obs"),
             (Box::new(|s| s.reset_obs = vec![0.0; 3]), "segments[0].reset_obs"),
             (Box::new(|s| s.rewards[1] = f32::NAN), "segments[0].rewards[1]"),

@@ -266,6 +266,6 @@ fn synthetic_segment(
         rewards: (0..n).map(x).collect(),
         next_obs: (0..n * od).map(|k| x(k + t)).collect(),
         terminated: vec![false; n],
-        truncated: (0..n).map(|k| (t + k + 1) % 500 == 0).collect(),
+        truncated: (0..n).map(|k| (t + k + 1).is_multiple_of(500)).collect(),
     }
 }
