@@ -2,6 +2,10 @@
 //! that a command names once it knows its run directory (`RUN_DIR/logs/<name>.log`).
 //! Before [`attach`] (and in commands that never call it) the file sink drops events.
 
+// The learner-only build (`--no-default-features`) compiles this module without the
+// parts that step dm_control.
+#![cfg_attr(not(feature = "python"), allow(unused_imports, dead_code))]
+
 use std::io::Write;
 use std::path::Path;
 use std::sync::{Mutex, OnceLock};

@@ -13,6 +13,10 @@
 //! and the env step it was made at; once the run is done, evaluate the final weights
 //! once more and stop.
 
+// The learner-only build (`--no-default-features`) compiles this module without the
+// parts that step dm_control.
+#![cfg_attr(not(feature = "python"), allow(unused_imports, dead_code))]
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;

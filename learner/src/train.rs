@@ -16,6 +16,10 @@
 //! After the last episode: a final evaluation (unless step 2 just did one) and a
 //! checkpoint. On CPU the same seed gives the same `eval.csv`.
 
+// The learner-only build (`--no-default-features`) compiles this module without the
+// parts that step dm_control.
+#![cfg_attr(not(feature = "python"), allow(unused_imports, dead_code))]
+
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};

@@ -64,13 +64,19 @@ fn values(stats: &iqrl_learner::agent::UpdateStats) -> Vec<(&'static str, f64)> 
 }
 
 fn same_updates(cfg: &Config) {
+    same_updates_on(cfg, Device::Cpu, 1e-5);
+}
+
+/// Four updates of the optimised and the reference path from the same weights and
+/// batches on `device` give the same losses and statistics to `tol` (relative).
+fn same_updates_on(cfg: &Config, device: Device, tol: f64) {
     let r = replay(cfg);
-    let mut fast = Agent::new(cfg, &dims(), Device::Cpu).unwrap();
-    let mut slow = Agent::new(cfg, &dims(), Device::Cpu).unwrap();
+    let mut fast = Agent::new(cfg, &dims(), device).unwrap();
+    let mut slow = Agent::new(cfg, &dims(), device).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     for step in 0..4 {
         let host = r.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng).unwrap();
-        let batch = host.to_device(Device::Cpu, 7, 3);
+        let batch = host.to_device(device, 7, 3);
         tch::manual_seed(100 + step);
         let a = values(&fast.update_on(&batch));
         tch::manual_seed(100 + step);
@@ -79,7 +85,8 @@ fn same_updates(cfg: &Config) {
             if x.is_nan() && y.is_nan() {
                 continue;
             }
-            let tol = 1e-5 * (1.0 + x.abs().max(y.abs()));
+            assert!(x.is_finite() == y.is_finite(), "update {step}: {name} {x} vs {y}");
+            let tol = tol * (1.0 + x.abs().max(y.abs()));
             assert!((x - y).abs() <= tol, "update {step}: {name} optimised {x} vs reference {y}");
         }
     }
@@ -89,6 +96,23 @@ fn same_updates(cfg: &Config) {
 fn optimised_update_equals_reference_paper_config() {
     let _guard = lock();
     same_updates(&small_cfg());
+}
+
+/// The CUDA path (issue 8): on a GPU the optimised update runs on the device and agrees
+/// with the reference there; without one the test says why it did nothing.
+#[test]
+fn cuda_update_equals_reference_when_a_gpu_is_present() {
+    if !tch::Cuda::is_available() {
+        eprintln!(
+            "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
+        );
+        return;
+    }
+    let _guard = lock();
+    let mut cfg = small_cfg();
+    cfg.system.device = "cuda".into();
+    // cuBLAS may reorder sums between the two paths: a looser tolerance than on CPU.
+    same_updates_on(&cfg, Device::Cuda(0), 1e-4);
 }
 
 #[test]

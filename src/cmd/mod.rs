@@ -1,8 +1,12 @@
-//! Subcommands of `iqrl`, one module each.
+//! Subcommands of `iqrl`, one module each. Those that step dm_control (`train`, `actor`,
+//! `eval`, `bench env`) exist only with the `python` feature (the default); a learner-only
+//! build (`--no-default-features`, scripts/build-gpu-binary) leaves them out.
 
+#[cfg(feature = "python")]
 mod actor;
 mod bench;
 mod config;
+#[cfg(feature = "python")]
 mod eval;
 mod export;
 mod learner;
@@ -10,6 +14,7 @@ mod local;
 mod plot;
 mod policy;
 mod tasks;
+#[cfg(feature = "python")]
 mod train;
 
 use clap::{Args, Subcommand};
@@ -23,14 +28,17 @@ pub enum Command {
     /// List every dm_control task with its observation and action sizes and tier.
     Tasks(tasks::TasksArgs),
     /// Train in one process: collect an episode, update, evaluate (paper Algorithm 1).
+    #[cfg(feature = "python")]
     Train(train::TrainArgs),
     /// Run the gRPC learner service that actors stream transitions to.
     Learner(learner::LearnerArgs),
     /// Run one actor process against a learner (train or eval role).
+    #[cfg(feature = "python")]
     Actor(actor::ActorArgs),
     /// Start a learner, N actors and an evaluator as child processes on loopback.
     Local(local::LocalArgs),
     /// Evaluate a run's checkpoint; optionally save a rendered episode as a video.
+    #[cfg(feature = "python")]
     Eval(eval::EvalArgs),
     /// Plot eval return, latent rank and active codebook of run directories.
     Plot(plot::PlotArgs),
@@ -46,10 +54,13 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
     match cmd {
         Command::Config(a) => config::run(a),
         Command::Tasks(a) => tasks::run(a),
+        #[cfg(feature = "python")]
         Command::Train(a) => train::run(a),
         Command::Learner(a) => learner::run(a),
+        #[cfg(feature = "python")]
         Command::Actor(a) => actor::run(a),
         Command::Local(a) => local::run(a),
+        #[cfg(feature = "python")]
         Command::Eval(a) => eval::run(a),
         Command::Plot(a) => plot::run(a),
         Command::Export(a) => export::run(a),

@@ -6,6 +6,10 @@
 //! `Agent` built from the run's config, then `Agent::acting_weights`), so what is
 //! evaluated and exported is exactly what the actors ran.
 
+// The learner-only build (`--no-default-features`) compiles this module without the
+// parts that step dm_control.
+#![cfg_attr(not(feature = "python"), allow(unused_imports, dead_code))]
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};

@@ -36,6 +36,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     }
     let cfg = a.config.resolve(&extra)?;
     let run = RunDir::create(&cfg, a.run_dir.as_deref())?;
+    crate::logfile::attach(&run.log_path("train"))?;
     println!("RUN_DIR {}", run.root().display());
     let mut trainer = iqrl_learner::train::SyncTrainer::new(cfg, run)?;
     let evals = trainer.run()?;

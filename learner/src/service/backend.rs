@@ -14,20 +14,8 @@ pub struct ReplayOnly {
 }
 
 impl Backend for ReplayOnly {
-    fn begin_episode(&mut self, stream: u64, obs: &[f32]) -> crate::Result<()> {
-        self.replay.begin_episode(stream, obs)
-    }
-
-    fn push(
-        &mut self,
-        stream: u64,
-        action: &[f32],
-        reward: f32,
-        next_obs: &[f32],
-        terminated: bool,
-        truncated: bool,
-    ) -> crate::Result<()> {
-        self.replay.push(stream, action, reward, next_obs, terminated, truncated)
+    fn replay(&mut self) -> &mut ReplayBuffer {
+        &mut self.replay
     }
 
     fn can_update(&self) -> bool {
@@ -137,20 +125,8 @@ pub fn parse_device(s: &str) -> crate::Result<tch::Device> {
 }
 
 impl Backend for AgentBackend {
-    fn begin_episode(&mut self, stream: u64, obs: &[f32]) -> crate::Result<()> {
-        self.replay.begin_episode(stream, obs)
-    }
-
-    fn push(
-        &mut self,
-        stream: u64,
-        action: &[f32],
-        reward: f32,
-        next_obs: &[f32],
-        terminated: bool,
-        truncated: bool,
-    ) -> crate::Result<()> {
-        self.replay.push(stream, action, reward, next_obs, terminated, truncated)
+    fn replay(&mut self) -> &mut ReplayBuffer {
+        &mut self.replay
     }
 
     fn can_update(&self) -> bool {

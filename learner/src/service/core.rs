@@ -27,18 +27,8 @@ use crate::rate_limit::{Counts, RateLimiter};
 /// The learning side the thread drives: replay buffer plus agent for real runs, a
 /// replay buffer alone for `iqrl bench ingest`.
 pub trait Backend: Send + 'static {
-    /// A new episode of `stream` starts with observation `obs`.
-    fn begin_episode(&mut self, stream: u64, obs: &[f32]) -> crate::Result<()>;
-    /// One transition of `stream`.
-    fn push(
-        &mut self,
-        stream: u64,
-        action: &[f32],
-        reward: f32,
-        next_obs: &[f32],
-        terminated: bool,
-        truncated: bool,
-    ) -> crate::Result<()>;
+    /// The replay buffer that ingested transitions go to.
+    fn replay(&mut self) -> &mut crate::replay::ReplayBuffer;
     /// Whether the replay holds enough to sample an update from.
     fn can_update(&self) -> bool;
     /// One update of the agent; statistics to log as `(name, value)`.
@@ -408,7 +398,7 @@ impl<B: Backend> Core<B> {
             let key = (id, s.env_index);
             let stream = (id << 16) | s.env_index as u64;
             if !s.reset_obs.is_empty() {
-                self.backend.begin_episode(stream, &s.reset_obs).map_err(internal)?;
+                self.backend.replay().begin_episode(stream, &s.reset_obs).map_err(internal)?;
                 self.open.insert(key, true);
             }
             let (od, ad) = (
@@ -422,6 +412,7 @@ impl<B: Backend> Core<B> {
                 }
                 let (t, u) = (s.terminated[j], s.truncated[j]);
                 self.backend
+                    .replay()
                     .push(
                         stream,
                         &s.actions[j * ad..(j + 1) * ad],

@@ -65,19 +65,8 @@ struct Timed {
 }
 
 impl Backend for Timed {
-    fn begin_episode(&mut self, s: u64, o: &[f32]) -> iqrl_learner::Result<()> {
-        self.replay.begin_episode(s, o)
-    }
-    fn push(
-        &mut self,
-        s: u64,
-        a: &[f32],
-        r: f32,
-        o: &[f32],
-        t: bool,
-        u: bool,
-    ) -> iqrl_learner::Result<()> {
-        self.replay.push(s, a, r, o, t, u)
+    fn replay(&mut self) -> &mut ReplayBuffer {
+        &mut self.replay
     }
     fn can_update(&self) -> bool {
         true

@@ -1,5 +1,6 @@
 //! `iqrl bench ...`: speed measurements (figures go to BENCHMARKS.md, never asserted).
 
+#[cfg(feature = "python")]
 mod env;
 mod ingest;
 mod learner;
@@ -10,6 +11,7 @@ use clap::Subcommand;
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Agent steps/s through the actor layer, next to plain Python dm_control.
+    #[cfg(feature = "python")]
     Env(env::BenchEnvArgs),
     /// Updates/s of the learner at the paper configuration (CPU and CUDA).
     Learner(learner::BenchLearnerArgs),
@@ -20,6 +22,7 @@ pub enum BenchCommand {
 /// Runs one benchmark.
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        #[cfg(feature = "python")]
         BenchCommand::Env(a) => env::run(a),
         BenchCommand::Learner(a) => learner::run(a),
         BenchCommand::Ingest(a) => ingest::run(a),
