@@ -15,10 +15,11 @@ fn local_with_one_actor_learns_cartpole_balance() {
         "td3.mlp_dims=[128, 128]",
         "encoder.dynamics_mlp_dims=[128, 128]",
         "encoder.mlp_dims=[128]",
-        "encoder.latent_dim=64",
+        "encoder.latent_dim=32",
         "td3.batch_size=128",
         "train.random_episodes=2",
-        "explore.decay_episodes=8",
+        "explore.decay_episodes=10",
+        "td3.n_step=3",
         "train.eval_every_episodes=4",
         "system.torch_threads=1",
         "system.device=\"cpu\"",
@@ -41,8 +42,9 @@ fn local_with_one_actor_learns_cartpole_balance() {
     assert!(rows.last().unwrap()[0] >= 40000.0, "{csv}");
     // Before learning has had an effect (the first 8000 env steps) the policy drops the
     // pole early: about 300 of 1000 in our runs (a random init scores 270-400). Later it
-    // balances for clearly longer; two measured runs: best late 773 and 593, final 612
-    // and 567.
+    // balances for clearly longer. The settings are those of the synchronous learning
+    // test (n-step 3, decay over 10 episodes): with n-step 1 and decay 8, one of three
+    // runs did not learn within the budget (best 405).
     let early: Vec<f64> = rows.iter().filter(|r| r[0] < 8000.0).map(|r| r[2]).collect();
     let early = early.iter().sum::<f64>() / early.len() as f64;
     let best_late = rows.iter().filter(|r| r[0] >= 20000.0).map(|r| r[2]).fold(0.0, f64::max);

@@ -25,10 +25,11 @@ pub const DEFAULT_QUICK_SETS: &[&str] = &[
     "td3.mlp_dims=[128, 128]",
     "encoder.dynamics_mlp_dims=[128, 128]",
     "encoder.mlp_dims=[128]",
-    "encoder.latent_dim=64",
+    "encoder.latent_dim=32",
     "td3.batch_size=128",
     "train.random_episodes=2",
-    "explore.decay_episodes=8",
+    "explore.decay_episodes=10",
+    "td3.n_step=3",
     "train.eval_every_episodes=5",
     "system.torch_threads=1",
 ];
