@@ -7,11 +7,15 @@ smoothing, actor loss Eq. (7) every second update, Polyak targets; replay sampli
 B windows from a flat buffer included, as the authors' code does it.
 
 Usage: python bench/torch_update.py [--device cpu|cuda] [--obs 24 --act 6 --latent 512]
-       [--updates 50] [--warmup 5] [--threads N]
+       [--updates 50] [--warmup 5] [--threads N] [--serve]
 Prints one line: `torch_update updates_per_s=<x> device=<d> obs=.. act=.. latent=..`.
+With --serve (how `iqrl bench learner --peer` drives it, alternating rounds with its own),
+it warms up, prints `ready`, then for each line `N` read from stdin times N updates and
+prints that line again; it exits at end of input.
 """
 import argparse
 import copy
+import sys
 import time
 
 import torch
@@ -147,6 +151,7 @@ def main():
     ap.add_argument("--updates", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--serve", action="store_true")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -167,17 +172,27 @@ def main():
 
     for _ in range(a.warmup):
         agent.update(*sample())
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(a.updates):
-        agent.update(*sample())
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    dt = time.perf_counter() - t0
-    mem = torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda" else 0
-    print(f"torch_update updates_per_s={a.updates / dt:.2f} device={a.device} obs={a.obs} act={a.act} "
-          f"latent={a.latent} batch={a.batch} gpu_mem_mib={mem:.0f}")
+
+    def timed(n):
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            agent.update(*sample())
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+        mem = torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda" else 0
+        print(f"torch_update updates_per_s={n / dt:.2f} device={a.device} obs={a.obs} act={a.act} "
+              f"latent={a.latent} batch={a.batch} gpu_mem_mib={mem:.0f}", flush=True)
+
+    if not a.serve:
+        timed(a.updates)
+        return
+    print("ready", flush=True)
+    for line in sys.stdin:
+        if line.strip():
+            timed(int(line))
 
 
 if __name__ == "__main__":

@@ -22,6 +22,11 @@ struct Cli {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     init_tracing(cli.log_level.as_deref());
+    if cli.cmd.trains() {
+        // Before any tensor exists: keeps libtorch's freed CPU memory in the heap
+        // (see iqrl_learner::host_memory; ~10% more updates/s on CPU, BENCHMARKS.md).
+        iqrl_learner::host_memory::keep_freed_memory();
+    }
     match cmd::run(cli.cmd) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

@@ -160,6 +160,10 @@ pub struct SystemConfig {
     pub log_every_updates: u64,
     /// Environments stepped together by one actor.
     pub envs_per_actor: usize,
+    /// On CUDA, capture the update as CUDA graphs (one with the actor step, one without)
+    /// and replay them: no per-kernel launch cost. Experimental: not yet measured on a GPU
+    /// (BENCHMARKS.md); ignored on CPU.
+    pub cuda_graphs: bool,
 }
 
 impl Default for TrainConfig {
@@ -233,6 +237,7 @@ impl Default for SystemConfig {
             torch_threads: 0,
             log_every_updates: 1000,
             envs_per_actor: 1,
+            cuda_graphs: false,
         }
     }
 }

@@ -251,6 +251,20 @@ impl EnsembleLinear {
         self.bias.baddbmm(x, &self.weight, 1.0, 1.0)
     }
 
+    /// The layer applied to `cat([x1, x2], -1)` without building the concatenation: the
+    /// weight's rows are split, `b + x1 W[.., :n1, ..] + x2 W[.., n1:, ..]`, so autograd
+    /// computes no gradient for an input that does not need one (the latent in TD3's
+    /// actor step). `[B, n1], [B, n2] -> [E, B, out]`.
+    pub fn forward_split(&self, x1: &Tensor, x2: &Tensor) -> Tensor {
+        let e = self.weight.size()[0];
+        let (b, n1, n2) = (x1.size()[0], x1.size()[1], x2.size()[1]);
+        let w1 = self.weight.narrow(1, 0, n1);
+        let w2 = self.weight.narrow(1, n1, n2);
+        let x1 = x1.unsqueeze(0).expand([e, b, n1], false);
+        let x2 = x2.unsqueeze(0).expand([e, b, n2], false);
+        self.bias.baddbmm(&x1, &w1, 1.0, 1.0).baddbmm(&x2, &w2, 1.0, 1.0)
+    }
+
     /// Member `k` alone, `[B, in] -> [B, out]` (the straightforward reference path).
     pub fn forward_member(&self, k: i64, x: &Tensor) -> Tensor {
         x.matmul(&self.weight.get(k)) + self.bias.get(k)
@@ -280,7 +294,11 @@ impl EnsembleNormedLinear {
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        let h = self.linear.forward(x);
+        self.norm_mish(self.linear.forward(x))
+    }
+
+    /// LayerNorm (per member) then Mish of a linear output `[E, B, out]`.
+    fn norm_mish(&self, h: Tensor) -> Tensor {
         let out = *h.size().last().unwrap();
         let t: Option<&Tensor> = None;
         (h.layer_norm([out], t, t, 1e-5, true) * &self.norm_weight + &self.norm_bias).mish()
@@ -325,12 +343,15 @@ impl CriticEnsemble {
         self.members
     }
 
-    /// All critics at once: `[B, latent], [B, act] -> [E, B]`.
+    /// All critics at once: `[B, latent], [B, act] -> [E, B]`. The first layer takes
+    /// `z` and `a` apart ([`EnsembleLinear::forward_split`]), so no gradient is computed
+    /// for `z` when it does not need one.
     pub fn forward(&self, z: &Tensor, a: &Tensor) -> Tensor {
-        let x = Tensor::cat(&[z, a], -1);
-        let s = x.size();
-        let mut h = x.unsqueeze(0).expand([self.members, s[0], s[1]], false);
-        for b in &self.hidden {
+        let Some((first, rest)) = self.hidden.split_first() else {
+            return self.out.forward_split(z, a).squeeze_dim(-1);
+        };
+        let mut h = first.norm_mish(first.linear.forward_split(z, a));
+        for b in rest {
             h = b.forward(&h);
         }
         self.out.forward(&h).squeeze_dim(-1)

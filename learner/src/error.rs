@@ -12,6 +12,9 @@ pub enum LearnerError {
     /// A tensor operation failed inside libtorch.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+    /// The configured device is unknown or not visible; the message says what to use.
+    #[error("device: {0}")]
+    Device(String),
     /// A metrics log (CSV, TensorBoard) was used wrongly; the message names the file.
     #[error("metrics: {0}")]
     Metrics(String),

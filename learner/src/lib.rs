@@ -9,6 +9,9 @@
 //! - [`train`]: the synchronous trainer (paper Algorithm 1 in one process).
 //! - [`metrics`]: CSV and TensorBoard writers of a run directory.
 //! - [`service`]: the gRPC learner service (ingest, weights, evaluation reports).
+//! - [`torch_ext`]: libtorch operations tch does not wrap (fused Adam, multi-tensor ops,
+//!   CUDA graphs), compiled from `csrc/torch_ext.cpp`.
+//! - [`host_memory`]: glibc malloc settings that keep libtorch's freed CPU memory.
 //! - [`rate_limit`]: keeps updates per inserted agent step at the configured UTD.
 //! - [`error`]: the crate's error type, [`LearnerError`].
 
@@ -16,11 +19,13 @@ pub mod agent;
 pub mod checkpoint;
 pub mod diagnostics;
 pub mod error;
+pub mod host_memory;
 pub mod metrics;
 pub mod rate_limit;
 pub mod replay;
 pub mod schedule;
 pub mod service;
+pub mod torch_ext;
 pub mod train;
 
 pub use error::{LearnerError, Result};

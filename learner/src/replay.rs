@@ -85,6 +85,36 @@ pub struct Batch {
     pub bootstrap_index: Tensor,
 }
 
+impl Batch {
+    /// A copy in new device memory.
+    pub fn deep_clone(&self) -> Self {
+        let c = |t: &Tensor| t.copy();
+        Self {
+            obs: c(&self.obs),
+            action: c(&self.action),
+            reward: c(&self.reward),
+            valid: c(&self.valid),
+            nstep_return: c(&self.nstep_return),
+            bootstrap_discount: c(&self.bootstrap_discount),
+            bootstrap_index: c(&self.bootstrap_index),
+        }
+    }
+
+    /// Copies `other` (same shapes) into this batch's tensors, which keep their memory
+    /// (the static inputs of a CUDA graph).
+    pub fn copy_from(&mut self, other: &Batch) {
+        tch::no_grad(|| {
+            self.obs.copy_(&other.obs);
+            self.action.copy_(&other.action);
+            self.reward.copy_(&other.reward);
+            self.valid.copy_(&other.valid);
+            self.nstep_return.copy_(&other.nstep_return);
+            self.bootstrap_discount.copy_(&other.bootstrap_discount);
+            self.bootstrap_index.copy_(&other.bootstrap_index);
+        });
+    }
+}
+
 impl HostBatch {
     /// The batch as tensors on `device` (one host-to-device copy per field).
     pub fn to_device(&self, device: Device, obs_dim: usize, action_dim: usize) -> Batch {

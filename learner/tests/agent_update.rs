@@ -115,6 +115,54 @@ fn cuda_update_equals_reference_when_a_gpu_is_present() {
     same_updates_on(&cfg, Device::Cuda(0), 1e-4);
 }
 
+/// CUDA graphs (issue 8): on a GPU, updates replayed from the captured graphs (after
+/// the eager warm-up, both phases of TD3's delayed actor step) give the same statistics
+/// and weights as eager updates; without a GPU the test says why it did nothing.
+#[test]
+fn cuda_graph_updates_equal_eager_updates_when_a_gpu_is_present() {
+    if !tch::Cuda::is_available() {
+        eprintln!(
+            "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
+        );
+        return;
+    }
+    let _guard = lock();
+    let mut cfg = small_cfg();
+    cfg.system.device = "cuda".into();
+    cfg.system.cuda_graphs = true;
+    // Target-policy noise off: graphs and eager draw from the generator at different
+    // offsets, and the comparison is of the arithmetic.
+    cfg.td3.policy_noise = 0.0;
+    let device = Device::Cuda(0);
+    let r = replay(&cfg);
+    let mut graphed = Agent::new(&cfg, &dims(), device).unwrap();
+    let mut eager = Agent::new(&cfg, &dims(), device).unwrap();
+    assert!(graphed.uses_cuda_graphs());
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for step in 0..10 {
+        let host = r.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng).unwrap();
+        let batch = host.to_device(device, 7, 3);
+        let a = values(&graphed.update_graphed_on(&batch).unwrap());
+        let b = values(&eager.update_on(&batch));
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            if x.is_nan() && y.is_nan() {
+                continue;
+            }
+            let tol = 1e-4 * (1.0 + x.abs().max(y.abs()));
+            assert!((x - y).abs() <= tol, "update {step}: {name} graphed {x} vs eager {y}");
+        }
+    }
+    assert_eq!(graphed.updates(), 10);
+    for role in ["rep", "critic", "actor", "critic_target"] {
+        for ((n, x), (_, y)) in
+            snapshot(store(&graphed, role)).iter().zip(snapshot(store(&eager, role)))
+        {
+            let d = f64::try_from((x - &y).abs().max()).unwrap();
+            assert!(d < 1e-4, "{role} {n}: graphed and eager weights differ by {d}");
+        }
+    }
+}
+
 #[test]
 fn optimised_update_equals_reference_ablations() {
     let _guard = lock();

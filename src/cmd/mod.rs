@@ -49,6 +49,19 @@ pub enum Command {
     Bench(bench::BenchCommand),
 }
 
+impl Command {
+    /// Whether this command runs learning updates in this process (and so benefits from
+    /// the learner's allocator settings).
+    pub fn trains(&self) -> bool {
+        match self {
+            #[cfg(feature = "python")]
+            Command::Train(_) => true,
+            Command::Learner(_) | Command::Bench(_) => true,
+            _ => false,
+        }
+    }
+}
+
 /// Runs one subcommand.
 pub fn run(cmd: Command) -> anyhow::Result<()> {
     match cmd {

@@ -17,6 +17,7 @@
 //! [`Agent::update_reference_on`] is the same algorithm written straightforwardly (one
 //! pass per time step and per critic) that the tests compare it with.
 
+mod graphed;
 mod optim;
 mod reference;
 
@@ -83,6 +84,22 @@ pub struct UpdateStats {
 }
 
 impl UpdateStats {
+    /// The same statistics tensors (no copy).
+    pub fn shallow_clone(&self) -> Self {
+        let c = |t: &Tensor| t.shallow_clone();
+        Self {
+            updates: self.updates,
+            rep_loss: c(&self.rep_loss),
+            rep_cosine: c(&self.rep_cosine),
+            critic_loss: c(&self.critic_loss),
+            actor_loss: self.actor_loss.as_ref().map(c),
+            q: [c(&self.q[0]), c(&self.q[1]), c(&self.q[2]), c(&self.q[3])],
+            target_mean: c(&self.target_mean),
+            rep_grad_norm: c(&self.rep_grad_norm),
+            critic_grad_norm: c(&self.critic_grad_norm),
+        }
+    }
+
     /// The names of [`Self::values`] with NaN (for rows written before any update).
     pub fn nan_values() -> Vec<(&'static str, f64)> {
         [
@@ -159,6 +176,8 @@ pub struct Agent {
     rep_weights: Tensor,
     updates: u64,
     rng: ChaCha8Rng,
+    /// CUDA-graph state of [`Agent::update`] (`system.cuda_graphs`).
+    graphs: graphed::Graphs,
 }
 
 fn pairs(target: &nn::VarStore, online: &nn::VarStore) -> Vec<(Tensor, Tensor)> {
@@ -169,13 +188,11 @@ fn pairs(target: &nn::VarStore, online: &nn::VarStore) -> Vec<(Tensor, Tensor)> 
     names.into_iter().map(|n| (t[n].shallow_clone(), o[n].shallow_clone())).collect()
 }
 
-/// Moves every target tensor towards its online tensor by `tau`: `t <- t + tau (o - t)`.
+/// Moves every target tensor towards its online tensor by `tau`: `t <- t + tau (o - t)`,
+/// in one multi-tensor op.
 pub fn polyak(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
-    tch::no_grad(|| {
-        for (mut t, o) in pairs(target, online) {
-            let _ = t.lerp_(&o, tau);
-        }
-    });
+    let (t, o): (Vec<Tensor>, Vec<Tensor>) = pairs(target, online).into_iter().unzip();
+    crate::torch_ext::foreach_lerp(&t, &o, tau).expect("Polyak step");
 }
 
 fn hard_copy(target: &mut nn::VarStore, online: &nn::VarStore) {
@@ -268,6 +285,7 @@ impl Agent {
             rep_weights: Tensor::from_slice(&w).to_device(device),
             updates: 0,
             rng: ChaCha8Rng::seed_from_u64(cfg.train.seed ^ 0x5eed_2e9a_1a7e_u64),
+            graphs: graphed::Graphs::default(),
         })
     }
 
@@ -374,20 +392,31 @@ impl Agent {
         Ok(host.to_device(self.device, self.dims.obs_dim, self.dims.action_dim))
     }
 
-    /// One update on a freshly sampled batch (replay sampling included).
+    /// One update on a freshly sampled batch (replay sampling included), through CUDA
+    /// graphs when [`Agent::uses_cuda_graphs`].
     pub fn update(&mut self, replay: &ReplayBuffer) -> Result<UpdateStats> {
         let batch = self.sample(replay)?;
+        if self.uses_cuda_graphs() {
+            return self.update_graphed_on(&batch);
+        }
         Ok(self.update_on(&batch))
     }
 
     /// One optimised update on `batch`.
     pub fn update_on(&mut self, batch: &Batch) -> UpdateStats {
-        self.update_impl(batch, false)
+        let actor_step = self.next_update_steps_actor();
+        self.update_impl(batch, false, actor_step)
     }
 
     /// The same update written straightforwardly (reference for the tests).
     pub fn update_reference_on(&mut self, batch: &Batch) -> UpdateStats {
-        self.update_impl(batch, true)
+        let actor_step = self.next_update_steps_actor();
+        self.update_impl(batch, true, actor_step)
+    }
+
+    /// Whether the next update includes the actor step (every `actor_update_freq`-th).
+    fn next_update_steps_actor(&self) -> bool {
+        (self.updates + 1).is_multiple_of(self.cfg.td3.actor_update_freq as u64)
     }
 
     /// `(L_rep, mean cosine)` of Eq. (5) on `batch` with the current weights, no step
@@ -501,7 +530,7 @@ impl Agent {
         })
     }
 
-    fn update_impl(&mut self, batch: &Batch, reference: bool) -> UpdateStats {
+    fn update_impl(&mut self, batch: &Batch, reference: bool, actor_step: bool) -> UpdateStats {
         self.updates += 1;
         let b = batch.obs.size()[0];
         // Random draws first, in a fixed order, so both paths see the same numbers.
@@ -550,23 +579,29 @@ impl Agent {
         let q_stats = [qd.mean(Kind::Float), qd.std(true), qd.min(), qd.max()];
 
         // 3. Actor, Eq. (7), every `actor_update_freq` updates; then the TD3 targets.
-        let actor_loss =
-            self.updates.is_multiple_of(self.cfg.td3.actor_update_freq as u64).then(|| {
-                let a = self.actor.forward(&z);
-                let qa = if reference {
-                    self.critic_reference(&z, &a)
-                } else {
-                    self.critic.forward(&z, &a)
-                };
-                let loss = -Self::min_over_pair(&qa, &pair).mean(Kind::Float);
-                self.actor_opt.zero_grad();
-                loss.backward();
-                self.actor_opt.step();
-                let tau = self.cfg.td3.tau;
-                polyak(&self.actor_target_vs, &self.actor_vs, tau);
-                polyak(&self.critic_target_vs, &self.critic_vs, tau);
-                loss.detach()
-            });
+        let actor_loss = actor_step.then(|| {
+            let a = self.actor.forward(&z);
+            // The critics are constants of L_pi: without `requires_grad` on their
+            // weights, backward skips their weight gradients (which the straight
+            // version computes and the next critic step zeroes).
+            let frozen = !reference;
+            if frozen {
+                set_requires_grad(self.critic_opt.params(), false);
+            }
+            let qa =
+                if reference { self.critic_reference(&z, &a) } else { self.critic.forward(&z, &a) };
+            let loss = -Self::min_over_pair(&qa, &pair).mean(Kind::Float);
+            self.actor_opt.zero_grad();
+            loss.backward();
+            if frozen {
+                set_requires_grad(self.critic_opt.params(), true);
+            }
+            self.actor_opt.step();
+            let tau = self.cfg.td3.tau;
+            polyak(&self.actor_target_vs, &self.actor_vs, tau);
+            polyak(&self.critic_target_vs, &self.critic_vs, tau);
+            loss.detach()
+        });
         UpdateStats {
             updates: self.updates,
             rep_loss,
@@ -581,14 +616,18 @@ impl Agent {
     }
 }
 
+fn set_requires_grad(params: &[Tensor], on: bool) {
+    for p in params {
+        let _ = p.set_requires_grad(on);
+    }
+}
+
 /// [`polyak`] for a target store that holds a subset (by name) of the online store.
 fn polyak_prefix(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
     let o = online.variables();
-    tch::no_grad(|| {
-        for (n, mut t) in target.variables() {
-            let _ = t.lerp_(&o[&n], tau);
-        }
-    });
+    let (t, o): (Vec<Tensor>, Vec<Tensor>) =
+        target.variables().into_iter().map(|(n, t)| (t, o[&n].shallow_clone())).unzip();
+    crate::torch_ext::foreach_lerp(&t, &o, tau).expect("EMA step");
 }
 
 #[allow(dead_code)]

@@ -1,6 +1,10 @@
-//! Adam and AdamW written out over tensors, so that their state (moments, step count)
-//! can be checkpointed by name and no step needs a host-device synchronisation
-//! (tch's optimiser hides its state, and its `clip_grad_norm` reads the norm on the host).
+//! Adam and AdamW over the variables of one `VarStore`, stepped by PyTorch's fused
+//! multi-tensor kernel (`at::_fused_adamw_`, through [`crate::torch_ext`]): one pass over
+//! all parameters instead of ~8 elementwise kernels per parameter (on CPU the default
+//! `torch.optim.Adam` is that per-parameter loop; measured ~7x faster for 3.2M
+//! parameters). The state (moments, step count) is ours, so it is checkpointed by name,
+//! and the step counts live on the device so that no step reads the host (CUDA graphs
+//! replay it unchanged).
 //!
 //! The arithmetic is PyTorch's `torch.optim.Adam` / `AdamW` (non-amsgrad):
 //! `m <- b1 m + (1 - b1) g`, `v <- b2 v + (1 - b2) g^2`,
@@ -9,7 +13,9 @@
 
 use std::collections::HashMap;
 
-use tch::{nn, Tensor};
+use tch::{nn, Kind, Tensor};
+
+use crate::torch_ext;
 
 /// One Adam(W) optimiser over the trainable variables of one `VarStore`.
 #[derive(Debug)]
@@ -18,6 +24,9 @@ pub struct Adam {
     params: Vec<Tensor>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
+    /// Per-parameter step counts (float scalars on the device), as the fused kernel
+    /// wants them; all equal to `step` unless a parameter had no gradient.
+    device_steps: Vec<Tensor>,
     step: u64,
     lr: f64,
     beta1: f64,
@@ -34,8 +43,22 @@ impl Adam {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let m = vars.iter().map(|(_, p)| p.zeros_like()).collect();
         let v = vars.iter().map(|(_, p)| p.zeros_like()).collect();
+        let device_steps =
+            vars.iter().map(|(_, p)| Tensor::zeros([], (Kind::Float, p.device()))).collect();
         let (names, params) = vars.into_iter().unzip();
-        Self { names, params, m, v, step: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay }
+        Self {
+            names,
+            params,
+            m,
+            v,
+            device_steps,
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+        }
     }
 
     /// The parameters, in name order.
@@ -48,6 +71,17 @@ impl Adam {
         self.step
     }
 
+    /// Counts `n` steps taken by replaying a captured step (CUDA graphs), whose device
+    /// step counts advanced inside the graph.
+    pub fn count_replayed_steps(&mut self, n: u64) {
+        self.step += n;
+    }
+
+    /// Sets the host step count only (after a capture advanced it without running).
+    pub(crate) fn set_steps(&mut self, n: u64) {
+        self.step = n;
+    }
+
     /// Zeroes the gradients of the parameters.
     pub fn zero_grad(&mut self) {
         for p in &mut self.params {
@@ -57,64 +91,27 @@ impl Adam {
 
     /// Global L2 norm of the gradients, as a scalar tensor (no synchronisation).
     pub fn grad_norm(&self) -> Tensor {
-        let norms: Vec<Tensor> = self
-            .params
-            .iter()
-            .map(|p| p.grad())
-            .filter(|g| g.defined())
-            .map(|g| g.norm())
-            .collect();
-        if norms.is_empty() {
-            return Tensor::zeros([], (tch::Kind::Float, self.params[0].device()));
-        }
-        Tensor::stack(&norms, 0).norm()
+        torch_ext::clip_grad_norm(&self.params, 0.0).expect("gradient norm")
     }
 
     /// Scales the gradients so that their global norm is at most `max` (PyTorch's
     /// `clip_grad_norm_`, coefficient `max / (norm + 1e-6)` clamped at 1), computed on
     /// the device; returns the norm before clipping.
     pub fn clip_grad_norm(&mut self, max: f64) -> Tensor {
-        let total = self.grad_norm();
-        tch::no_grad(|| {
-            let coef = ((&total + 1e-6).reciprocal() * max).clamp_max(1.0);
-            for p in &self.params {
-                let mut g = p.grad();
-                if g.defined() {
-                    let _ = g.g_mul_(&coef);
-                }
-            }
-        });
-        total
+        torch_ext::clip_grad_norm(&self.params, max).expect("gradient clipping")
     }
 
     /// One step over the parameters that have a gradient.
     pub fn step(&mut self) {
         self.step += 1;
-        let t = self.step as i32;
-        let bc1 = 1.0 - self.beta1.powi(t);
-        let bc2 = 1.0 - self.beta2.powi(t);
-        let step_size = self.lr / bc1;
-        let bc2_sqrt = bc2.sqrt();
-        tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                if self.weight_decay != 0.0 {
-                    let _ = p.g_mul_scalar_(1.0 - self.lr * self.weight_decay);
-                }
-                let _ = m.lerp_(&g, 1.0 - self.beta1);
-                let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
-                // denom = (sqrt(v) / sqrt(bc2) + eps) / (-step_size), so that
-                // p += m / denom is p -= step_size * m / (sqrt(v) / sqrt(bc2) + eps).
-                let mut denom = v.sqrt();
-                let _ = denom.g_div_scalar_(bc2_sqrt);
-                let _ = denom.g_add_scalar_(self.eps);
-                let _ = denom.g_div_scalar_(-step_size);
-                let _ = p.addcdiv_(m, &denom);
-            }
-        });
+        let h = torch_ext::AdamHyper {
+            lr: self.lr,
+            betas: (self.beta1, self.beta2),
+            weight_decay: self.weight_decay,
+            eps: self.eps,
+        };
+        torch_ext::fused_adamw(&self.params, &self.m, &self.v, &self.device_steps, &h)
+            .expect("fused Adam step");
     }
 
     /// The state as named tensors (`m.<name>`, `v.<name>`) plus the step count.
@@ -146,6 +143,9 @@ impl Adam {
                 }
                 tch::no_grad(|| dst.copy_(src));
             }
+        }
+        for s in &mut self.device_steps {
+            let _ = s.fill_(step as f64);
         }
         self.step = step;
         Ok(())

@@ -57,7 +57,7 @@ impl AgentBackend {
         run: &iqrl_common::rundir::RunDir,
         resume: bool,
     ) -> crate::Result<(Self, Option<super::core::ServiceState>)> {
-        let device = parse_device(&cfg.system.device)?;
+        let device = crate::train::parse_device(&cfg.system.device)?;
         if cfg.system.torch_threads > 0 {
             tch::set_num_threads(cfg.system.torch_threads);
         }
@@ -105,23 +105,6 @@ impl AgentBackend {
             ))
         })
     }
-}
-
-/// `auto`, `cpu`, `cuda`, `cuda:N`.
-pub fn parse_device(s: &str) -> crate::Result<tch::Device> {
-    Ok(match s {
-        "auto" => tch::Device::cuda_if_available(),
-        "cpu" => tch::Device::Cpu,
-        "cuda" => tch::Device::Cuda(0),
-        other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
-            Some(n) => tch::Device::Cuda(n),
-            None => {
-                return Err(crate::LearnerError::Service(format!(
-                    "system.device: `{other}` is not auto, cpu, cuda or cuda:N"
-                )))
-            }
-        },
-    })
 }
 
 impl Backend for AgentBackend {

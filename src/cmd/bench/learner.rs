@@ -1,12 +1,19 @@
 //! `iqrl bench learner`: updates/s of the iQRL update at the paper configuration
-//! (replay sampling included), and at dog-run's sizes.
+//! (replay sampling included), at walker-walk and dog-run sizes, optionally side by side
+//! with the plain PyTorch update of `bench/torch_update.py` (`--peer PYTHON`).
 //!
 //! The replay is filled with synthetic episodes of the task's sizes (random
 //! observations, actions and rewards: the arithmetic of an update does not depend on
-//! the values), then `--updates` updates are timed after `--warmup` untimed ones.
+//! the values). After `--warmup` untimed updates, `--rounds` rounds each time
+//! `--updates` updates of ours and then, with `--peer`, as many of the peer (a child
+//! process kept alive across rounds, `--serve` mode), so that both see the same machine
+//! load; the ratio is reported of the best rounds and of the medians.
 
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::Instant;
 
+use anyhow::{bail, Context};
 use clap::Args;
 use iqrl_common::config::Config;
 use iqrl_learner::agent::{replay_window, Agent, AgentDims};
@@ -23,15 +30,24 @@ pub struct BenchLearnerArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Timed updates per configuration.
+    /// Timed updates per round.
     #[arg(long, default_value_t = 50)]
     updates: u64,
     /// Untimed updates first (allocator and kernel warm-up).
     #[arg(long, default_value_t = 5)]
     warmup: u64,
+    /// Timed rounds (alternating with the peer when there is one).
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
     /// Only the given task's sizes (skip the dog-run sizes).
     #[arg(long)]
     only_task: bool,
+    /// A Python with torch: runs `--peer-script` side by side and prints the ratio.
+    #[arg(long)]
+    peer: Option<String>,
+    /// The plain PyTorch update the peer runs.
+    #[arg(long, default_value = "bench/torch_update.py")]
+    peer_script: String,
 }
 
 /// Observation and action sizes of the tasks benchmarked (REFERENCE.md section 4).
@@ -71,55 +87,220 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
         let (obs, act) = sizes(&t).ok_or_else(|| {
             anyhow::anyhow!("bench learner knows the sizes of walker, dog, humanoid, cheetah, quadruped, cartpole, hopper, acrobot, reacher, fish; not `{t}`")
         })?;
-        let ups = bench_one(&cfg, obs, act, a.warmup, a.updates)?;
-        println!(
-            "task {t}: obs {obs} act {act} latent {}x{} batch {} horizon {} critics {} device {}: {ups:.2} updates/s",
-            cfg.encoder.latent_dim,
-            cfg.encoder.fsq_levels.len(),
-            cfg.td3.batch_size,
-            cfg.encoder.horizon,
-            cfg.td3.num_critics,
-            a.device
-        );
+        bench_task(&a, &t, &cfg, obs, act)?;
     }
     Ok(())
 }
 
-fn bench_one(cfg: &Config, obs: usize, act: usize, warmup: u64, n: u64) -> anyhow::Result<f64> {
-    let dims = AgentDims {
-        obs_dim: obs,
-        action_dim: act,
-        action_low: vec![-1.0; act],
-        action_high: vec![1.0; act],
+fn bench_task(
+    a: &BenchLearnerArgs,
+    task: &str,
+    cfg: &Config,
+    obs: usize,
+    act: usize,
+) -> anyhow::Result<()> {
+    let e = &cfg.encoder;
+    println!(
+        "task {task}: obs {obs} act {act} latent {}x{} batch {} horizon {} n-step {} critics {} device {} cuda_graphs {}",
+        e.latent_dim,
+        e.fsq_levels.len(),
+        cfg.td3.batch_size,
+        e.horizon,
+        cfg.td3.n_step,
+        cfg.td3.num_critics,
+        a.device,
+        cfg.system.cuda_graphs,
+    );
+    let mut ours = Ours::new(cfg, obs, act)?;
+    let mut peer = match &a.peer {
+        Some(python) => Some(Peer::start(python, &a.peer_script, a, cfg, obs, act)?),
+        None => None,
     };
-    let device = iqrl_learner::train::device_of(cfg);
-    let mut agent = Agent::new(cfg, &dims, device)?;
-    let mut replay =
-        ReplayBuffer::new(cfg.td3.buffer_size.min(100_000), obs, act, replay_window(cfg));
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let mut o: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
-    for ep in 0..20u64 {
-        replay.begin_episode(0, &o)?;
-        for t in 0..500 {
-            let a: Vec<f32> = (0..act).map(|_| rng.random_range(-1.0..1.0)).collect();
-            o = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
-            replay.push(0, &a, rng.random_range(0.0..1.0), &o, false, t == 499)?;
+    ours.run(a.warmup)?;
+    let (mut mine, mut theirs) = (Vec::new(), Vec::new());
+    for round in 1..=a.rounds {
+        let u = ours.timed(a.updates)?;
+        mine.push(u);
+        let mut line = format!("round {round}: iqrl updates_per_s={u:.2}");
+        if let Some(p) = peer.as_mut() {
+            let v = p.timed(a.updates)?;
+            theirs.push(v);
+            line += &format!(" torch updates_per_s={v:.2} ratio={:.3}", u / v);
         }
-        let _ = ep;
+        println!("{line}");
     }
-    let sync = |s: &iqrl_learner::agent::UpdateStats| {
-        let _ = f64::try_from(&s.critic_loss);
-    };
-    for _ in 0..warmup {
-        sync(&agent.update(&replay)?);
+    let mem = ours.gpu_memory();
+    let mut summary = format!(
+        "result {task}: updates_per_s={:.2} (best of {}; median {:.2}){mem}",
+        best(&mine),
+        mine.len(),
+        median(&mine)
+    );
+    if let Some(p) = peer.as_mut() {
+        summary += &format!(
+            "; torch updates_per_s={:.2} (median {:.2}){}; ratio_best={:.3} ratio_median={:.3}",
+            best(&theirs),
+            median(&theirs),
+            p.memory,
+            best(&mine) / best(&theirs),
+            median(&mine) / median(&theirs)
+        );
     }
-    let start = Instant::now();
-    let mut last = None;
-    for _ in 0..n {
-        last = Some(agent.update(&replay)?);
+    println!("{summary}");
+    Ok(())
+}
+
+fn best(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::NAN, f64::max)
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() {
+        return f64::NAN;
     }
-    if let Some(s) = &last {
-        sync(s);
+    let m = s.len() / 2;
+    if s.len() % 2 == 1 {
+        s[m]
+    } else {
+        (s[m - 1] + s[m]) / 2.0
     }
-    Ok(n as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Our agent on a replay of synthetic episodes.
+struct Ours {
+    agent: Agent,
+    replay: ReplayBuffer,
+}
+
+impl Ours {
+    fn new(cfg: &Config, obs: usize, act: usize) -> anyhow::Result<Self> {
+        let dims = AgentDims {
+            obs_dim: obs,
+            action_dim: act,
+            action_low: vec![-1.0; act],
+            action_high: vec![1.0; act],
+        };
+        let device = iqrl_learner::train::device_of(cfg)?;
+        let agent = Agent::new(cfg, &dims, device)?;
+        let mut replay =
+            ReplayBuffer::new(cfg.td3.buffer_size.min(100_000), obs, act, replay_window(cfg));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut o: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for _episode in 0..20 {
+            replay.begin_episode(0, &o)?;
+            for t in 0..500 {
+                let a: Vec<f32> = (0..act).map(|_| rng.random_range(-1.0..1.0)).collect();
+                o = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+                replay.push(0, &a, rng.random_range(0.0..1.0), &o, false, t == 499)?;
+            }
+        }
+        Ok(Self { agent, replay })
+    }
+
+    /// `n` updates, then waits for the device (reads one loss).
+    fn run(&mut self, n: u64) -> anyhow::Result<()> {
+        let mut last = None;
+        for _ in 0..n {
+            last = Some(self.agent.update(&self.replay)?);
+        }
+        if let Some(s) = &last {
+            let _ = f64::try_from(&s.critic_loss);
+        }
+        Ok(())
+    }
+
+    fn timed(&mut self, n: u64) -> anyhow::Result<f64> {
+        let start = Instant::now();
+        self.run(n)?;
+        Ok(n as f64 / start.elapsed().as_secs_f64())
+    }
+
+    /// ` gpu_mem_mib=<peak allocated>` on CUDA, empty on CPU.
+    fn gpu_memory(&self) -> String {
+        match self.agent.device() {
+            tch::Device::Cuda(i) => match iqrl_learner::torch_ext::cuda_peak_memory(i) {
+                Ok((alloc, reserved)) => format!(
+                    " gpu_mem_mib={:.0} gpu_reserved_mib={:.0}",
+                    alloc as f64 / 1048576.0,
+                    reserved as f64 / 1048576.0
+                ),
+                Err(e) => format!(" gpu_mem_mib=? ({e})"),
+            },
+            _ => String::new(),
+        }
+    }
+}
+
+/// `bench/torch_update.py --serve` as a child process.
+struct Peer {
+    _child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+    /// ` gpu_mem_mib=..` from its last line (empty on CPU).
+    memory: String,
+}
+
+impl Peer {
+    fn start(
+        python: &str,
+        script: &str,
+        a: &BenchLearnerArgs,
+        cfg: &Config,
+        obs: usize,
+        act: usize,
+    ) -> anyhow::Result<Self> {
+        if !std::path::Path::new(script).exists() {
+            bail!("peer script {script} not found; run from the repository root or pass --peer-script");
+        }
+        let device = if a.device.starts_with("cuda") || a.device == "auto" {
+            if a.device == "auto" {
+                "cuda".to_string()
+            } else {
+                a.device.clone()
+            }
+        } else {
+            "cpu".to_string()
+        };
+        let mut child = Command::new(python)
+            .arg(script)
+            .arg("--serve")
+            .args(["--device", &device])
+            .args(["--obs", &obs.to_string(), "--act", &act.to_string()])
+            .args(["--latent", &cfg.encoder.latent_dim.to_string()])
+            .args(["--batch", &cfg.td3.batch_size.to_string()])
+            .args(["--horizon", &cfg.encoder.horizon.to_string()])
+            .args(["--n-step", &cfg.td3.n_step.to_string()])
+            .args(["--warmup", &a.warmup.to_string()])
+            .args(["--threads", &tch::get_num_threads().to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting the peer `{python} {script}`"))?;
+        let stdin = child.stdin.take().expect("piped");
+        let mut stdout = BufReader::new(child.stdout.take().expect("piped"));
+        let mut line = String::new();
+        stdout.read_line(&mut line).context("reading the peer's ready line")?;
+        if line.trim() != "ready" {
+            bail!("the peer did not start (it printed {line:?}); see its error above");
+        }
+        Ok(Self { _child: child, stdin, stdout, memory: String::new() })
+    }
+
+    fn timed(&mut self, n: u64) -> anyhow::Result<f64> {
+        writeln!(self.stdin, "{n}").context("writing to the peer")?;
+        self.stdin.flush()?;
+        let mut line = String::new();
+        self.stdout.read_line(&mut line).context("reading the peer")?;
+        let field = |name: &str| {
+            line.split_whitespace().find_map(|w| w.strip_prefix(name)).map(str::to_string)
+        };
+        if let Some(m) = field("gpu_mem_mib=").filter(|m| m != "0") {
+            self.memory = format!(" gpu_mem_mib={m}");
+        }
+        field("updates_per_s=")
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| anyhow::anyhow!("unexpected line from the peer: {line:?}"))
+    }
 }

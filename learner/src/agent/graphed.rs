@@ -1,0 +1,123 @@
+//! The update as CUDA graphs (`system.cuda_graphs`): on a GPU one eager update launches
+//! hundreds of small kernels and the launches, not the arithmetic, bound its speed at
+//! batch 256. Capturing the whole update (forward, backward, fused Adam, EMA and Polyak
+//! steps) once and replaying it costs one launch per update.
+//!
+//! How, following PyTorch's whole-network capture recipe:
+//! 1. all update work runs on a side stream of this thread (capture cannot use the
+//!    default stream), and [`WARMUP_UPDATES`] eager updates run there first so that
+//!    cuBLAS workspaces, autograd's device thread and every gradient tensor exist;
+//! 2. two graphs are captured, one update without and one with the actor step (TD3's
+//!    delayed policy update), against a static batch whose tensors never move;
+//! 3. each update then copies the sampled batch into the static one and replays the
+//!    graph of its phase. Everything a replay depends on lives on the device: Adam's step
+//!    counts, the random noise (the generator's offsets advance per replay), the
+//!    statistics (overwritten by each replay, read when logged).
+//!
+//! Capture records kernels without running them, so the host counters it advanced
+//! (updates, optimiser steps) are put back, and the captured updates happen on replay.
+//! Needs libtorch with CUDA ([`crate::torch_ext::has_cuda`]) and two critics (the
+//! random critic pair of larger ensembles is drawn with `randperm`, which syncs).
+
+use tch::Device;
+
+use super::{Agent, UpdateStats};
+use crate::error::{LearnerError, Result};
+use crate::replay::Batch;
+use crate::torch_ext::{self, CudaGraph};
+
+/// Eager updates on the side stream before capturing.
+pub const WARMUP_UPDATES: u32 = 3;
+
+/// One captured update and the statistics tensors it writes.
+#[derive(Debug)]
+struct Captured {
+    graph: CudaGraph,
+    stats: UpdateStats,
+}
+
+/// The graphed-update state of an agent.
+#[derive(Debug, Default)]
+pub(super) struct Graphs {
+    /// Whether this thread's current stream is the side stream.
+    side_stream: bool,
+    warmup_done: u32,
+    /// `(static batch, without actor step, with actor step)` once captured.
+    captured: Option<(Batch, Captured, Captured)>,
+}
+
+fn graph_error(what: &str, e: tch::TchError) -> LearnerError {
+    LearnerError::Torch(tch::TchError::Torch(format!(
+        "CUDA graph {what} failed: {e}; run with `--set system.cuda_graphs=false`"
+    )))
+}
+
+impl Agent {
+    /// Whether [`Agent::update`] uses CUDA graphs: asked for, on CUDA, two critics.
+    pub fn uses_cuda_graphs(&self) -> bool {
+        self.cfg.system.cuda_graphs
+            && matches!(self.device, Device::Cuda(_))
+            && self.critic.members() == 2
+    }
+
+    /// One update on `batch` through the captured graphs (capturing them first, after the
+    /// warm-up updates). Only on CUDA; see the module docs.
+    pub fn update_graphed_on(&mut self, batch: &Batch) -> Result<UpdateStats> {
+        let Device::Cuda(index) = self.device else {
+            return Err(LearnerError::Torch(tch::TchError::Torch(
+                "CUDA graphs need a CUDA device (system.device)".into(),
+            )));
+        };
+        if !self.graphs.side_stream {
+            torch_ext::use_side_stream(index).map_err(|e| graph_error("set-up", e))?;
+            self.graphs.side_stream = true;
+        }
+        if self.graphs.captured.is_none() {
+            if self.graphs.warmup_done < WARMUP_UPDATES {
+                self.graphs.warmup_done += 1;
+                return Ok(self.update_on(batch));
+            }
+            let captured = self.capture(batch)?;
+            self.graphs.captured = Some(captured);
+        }
+        let actor_step = self.next_update_steps_actor();
+        let (fixed, without, with) = self.graphs.captured.as_mut().expect("captured above");
+        fixed.copy_from(batch);
+        let run = if actor_step { with } else { without };
+        run.graph.replay().map_err(|e| graph_error("replay", e))?;
+        let stats = run.stats.shallow_clone();
+        self.updates += 1;
+        self.count_replayed_optimiser_steps(actor_step);
+        Ok(UpdateStats { updates: self.updates, ..stats })
+    }
+
+    /// Captures the update without and with the actor step on a static copy of `batch`,
+    /// then restores the host counters the captures advanced.
+    fn capture(&mut self, batch: &Batch) -> Result<(Batch, Captured, Captured)> {
+        let fixed = batch.deep_clone();
+        let updates = self.updates;
+        let steps: Vec<u64> = self.optimisers_mut().iter().map(|(_, o)| o.steps()).collect();
+        let one = |agent: &mut Self, actor_step: bool| -> Result<Captured> {
+            let mut graph = CudaGraph::new().map_err(|e| graph_error("creation", e))?;
+            graph.capture_begin().map_err(|e| graph_error("capture", e))?;
+            let stats = agent.update_impl(&fixed, false, actor_step);
+            graph.capture_end().map_err(|e| graph_error("capture", e))?;
+            Ok(Captured { graph, stats })
+        };
+        let without = one(self, false)?;
+        let with = one(self, true)?;
+        self.updates = updates;
+        for ((_, o), s) in self.optimisers_mut().into_iter().zip(steps) {
+            o.set_steps(s);
+        }
+        Ok((fixed, without, with))
+    }
+
+    fn count_replayed_optimiser_steps(&mut self, actor_step: bool) {
+        for (role, o) in self.optimisers_mut() {
+            if role != "actor" || actor_step {
+                o.count_replayed_steps(1);
+            }
+        }
+    }
+}
