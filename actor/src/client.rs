@@ -277,13 +277,15 @@ impl Link {
         Ok(seq)
     }
 
-    /// Waits up to `timeout` until every queued chunk is acknowledged (or the run is done).
+    /// Waits up to `timeout` until every queued chunk is acknowledged. It keeps waiting
+    /// after the run is done: the learner answers every chunk it received (the one that
+    /// completed the budget included), and an actor that left early would miscount what
+    /// was stored.
     pub fn flush(&self, timeout: Duration) -> Result<bool> {
         let end = Instant::now() + timeout;
         let mut ob = self.shared.outbox.lock().expect("not poisoned");
         while !ob.pending.is_empty()
             && Instant::now() < end
-            && !self.counters().done
             && !self.shared.opts.interrupt.load(Ordering::SeqCst)
         {
             self.check()?;

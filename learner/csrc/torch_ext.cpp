@@ -126,6 +126,11 @@ char* iqrl_foreach_lerp(Tensor** targets, Tensor** online, int n, double weight)
   })
 }
 
+// `*out` = a copy of `t` in pinned (page-locked) host memory from libtorch's caching host
+// allocator, so that a copy to the GPU with non_blocking can be asynchronous. (tch's
+// `pin_memory` always passes the deprecated device argument.)
+char* iqrl_pin_memory(Tensor* t, Tensor** out) { IQRL_GUARD({ *out = new Tensor(t->pin_memory()); }) }
+
 #ifdef IQRL_CUDA
 struct IqrlGraph {
   at::cuda::CUDAGraph graph;

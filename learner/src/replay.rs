@@ -116,10 +116,19 @@ impl Batch {
 }
 
 impl HostBatch {
-    /// The batch as tensors on `device` (one host-to-device copy per field).
+    /// The batch as tensors on `device` (one host-to-device copy per field). On CUDA the
+    /// fields go through pinned memory and the copies are asynchronous, so the host can
+    /// sample the next batch while the device still runs this update (a copy from
+    /// pageable memory would wait for the stream).
     pub fn to_device(&self, device: Device, obs_dim: usize, action_dim: usize) -> Batch {
         let (b, l) = (self.batch_size as i64, self.window as i64);
-        let t = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).view(shape).to_device(device);
+        let move_to = |t: Tensor| match device {
+            Device::Cuda(_) => crate::torch_ext::pin_memory(&t)
+                .expect("pinned host memory")
+                .to_device_(device, t.kind(), true, false),
+            _ => t.to_device(device),
+        };
+        let t = |v: &[f32], shape: &[i64]| move_to(Tensor::from_slice(v).view(shape));
         Batch {
             obs: t(&self.obs, &[b, l + 1, obs_dim as i64]),
             action: t(&self.action, &[b, l, action_dim as i64]),
@@ -127,9 +136,9 @@ impl HostBatch {
             valid: t(&self.valid, &[b, l]),
             nstep_return: t(&self.nstep_return, &[b]),
             bootstrap_discount: t(&self.bootstrap_discount, &[b]),
-            bootstrap_index: Tensor::from_slice(&self.bootstrap_index)
-                .to_kind(Kind::Int64)
-                .to_device(device),
+            bootstrap_index: move_to(
+                Tensor::from_slice(&self.bootstrap_index).to_kind(Kind::Int64),
+            ),
         }
     }
 }

@@ -2,6 +2,7 @@
 //!
 //! - [`fused_adamw`]: one multi-tensor Adam(W) step (`at::_fused_adamw_`), CPU and CUDA;
 //! - [`clip_grad_norm`], [`foreach_lerp`]: multi-tensor gradient clipping and Polyak steps;
+//! - [`pin_memory`]: page-locked host copies for asynchronous host-to-GPU copies;
 //! - [`CudaGraph`], [`use_side_stream`], [`cuda_synchronize`], [`cuda_peak_memory`]: CUDA
 //!   graphs and memory statistics, present when libtorch has CUDA (`cfg(iqrl_cuda)`, set
 //!   by `build.rs`); elsewhere they return an error that says so.
@@ -35,6 +36,7 @@ extern "C" {
         max_norm: f64,
         out: *mut Raw,
     ) -> *mut c_char;
+    fn iqrl_pin_memory(t: Raw, out: *mut Raw) -> *mut c_char;
     fn iqrl_foreach_lerp(targets: *const Raw, online: *const Raw, n: c_int, w: f64) -> *mut c_char;
 }
 
@@ -120,6 +122,14 @@ pub fn foreach_lerp(targets: &[Tensor], online: &[Tensor], weight: f64) -> Resul
     let (t, o) = (raw(targets), raw(online));
     // SAFETY: live tensors of the borrowed slices.
     check(unsafe { iqrl_foreach_lerp(t.as_ptr(), o.as_ptr(), t.len() as c_int, weight) })
+}
+
+/// A copy of the CPU tensor `t` in pinned host memory (for asynchronous copies to a GPU).
+pub fn pin_memory(t: &Tensor) -> Result<Tensor, TchError> {
+    let mut out: Raw = std::ptr::null_mut();
+    // SAFETY: a live tensor; on success `out` is a new `at::Tensor*` that we own.
+    check(unsafe { iqrl_pin_memory(t.as_ptr() as Raw, &mut out) })?;
+    Ok(unsafe { Tensor::from_ptr(out) })
 }
 
 pub use cuda::{cuda_peak_memory, cuda_synchronize, use_side_stream, CudaGraph};

@@ -120,23 +120,26 @@ impl UpdateStats {
         .collect()
     }
 
-    /// Named host values (synchronises with the device).
+    /// Named host values, read in one device-to-host copy (the one synchronisation).
     pub fn values(&self) -> Vec<(&'static str, f64)> {
-        let f = |t: &Tensor| f64::try_from(t).unwrap_or(f64::NAN);
-        let mut v = vec![
-            ("rep_loss", f(&self.rep_loss)),
-            ("rep_cosine", f(&self.rep_cosine)),
-            ("critic_loss", f(&self.critic_loss)),
-            ("q_mean", f(&self.q[0])),
-            ("q_std", f(&self.q[1])),
-            ("q_min", f(&self.q[2])),
-            ("q_max", f(&self.q[3])),
-            ("target_mean", f(&self.target_mean)),
-            ("rep_grad_norm", f(&self.rep_grad_norm)),
-            ("critic_grad_norm", f(&self.critic_grad_norm)),
+        let nan = Tensor::full([], f64::NAN, (Kind::Float, self.rep_loss.device()));
+        let scalars = [
+            ("rep_loss", &self.rep_loss),
+            ("rep_cosine", &self.rep_cosine),
+            ("critic_loss", &self.critic_loss),
+            ("q_mean", &self.q[0]),
+            ("q_std", &self.q[1]),
+            ("q_min", &self.q[2]),
+            ("q_max", &self.q[3]),
+            ("target_mean", &self.target_mean),
+            ("rep_grad_norm", &self.rep_grad_norm),
+            ("critic_grad_norm", &self.critic_grad_norm),
+            ("actor_loss", self.actor_loss.as_ref().unwrap_or(&nan)),
         ];
-        v.push(("actor_loss", self.actor_loss.as_ref().map(f).unwrap_or(f64::NAN)));
-        v
+        let all: Vec<Tensor> = scalars.iter().map(|(_, t)| t.to_kind(Kind::Float)).collect();
+        let host = Vec::<f32>::try_from(Tensor::stack(&all, 0).to_device(Device::Cpu))
+            .unwrap_or_else(|_| vec![f32::NAN; scalars.len()]);
+        scalars.iter().zip(host).map(|((n, _), v)| (*n, v as f64)).collect()
     }
 }
 

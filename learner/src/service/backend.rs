@@ -22,8 +22,8 @@ impl Backend for ReplayOnly {
         true
     }
 
-    fn update(&mut self) -> crate::Result<Vec<(String, f64)>> {
-        Ok(Vec::new())
+    fn update(&mut self, _want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>> {
+        Ok(None)
     }
 
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {
@@ -116,9 +116,10 @@ impl Backend for AgentBackend {
         self.replay.sampleable() > 0
     }
 
-    fn update(&mut self) -> crate::Result<Vec<(String, f64)>> {
+    fn update(&mut self, want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>> {
         let stats = self.agent.update(&self.replay)?;
-        Ok(stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect())
+        Ok(want_stats
+            .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect()))
     }
 
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {

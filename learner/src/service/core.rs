@@ -31,8 +31,9 @@ pub trait Backend: Send + 'static {
     fn replay(&mut self) -> &mut crate::replay::ReplayBuffer;
     /// Whether the replay holds enough to sample an update from.
     fn can_update(&self) -> bool;
-    /// One update of the agent; statistics to log as `(name, value)`.
-    fn update(&mut self) -> crate::Result<Vec<(String, f64)>>;
+    /// One update of the agent; with `want_stats`, its statistics to log as `(name,
+    /// value)` (reading them waits for the device, so it is asked only when logging).
+    fn update(&mut self, want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>>;
     /// Encoder and actor as safetensors.
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>>;
     /// Exploration noise std for a given number of completed training episodes.
@@ -277,14 +278,13 @@ impl<B: Backend> Core<B> {
             }
             // 3. One owed update (once the replay can serve a batch).
             if self.s.limiter.owed(&self.counts()) > 0 && self.backend.can_update() {
-                let stats = self.backend.update()?;
+                let log_due = self.s.log_every_updates > 0
+                    && (self.st.updates + 1).is_multiple_of(self.s.log_every_updates)
+                    && self.train_log.is_some();
+                let stats = self.backend.update(log_due)?;
                 self.st.updates += 1;
-                if self.s.log_every_updates > 0
-                    && self.st.updates.is_multiple_of(self.s.log_every_updates)
-                {
-                    if let Some(log) = self.train_log.as_mut() {
-                        log(self.st.env_steps, &stats);
-                    }
+                if let (Some(stats), Some(log)) = (stats, self.train_log.as_mut()) {
+                    log(self.st.env_steps, &stats);
                 }
                 if self.st.updates.is_multiple_of(self.s.publish_every_updates.max(1)) {
                     self.publish_weights()?;

@@ -71,8 +71,8 @@ impl Backend for Timed {
     fn can_update(&self) -> bool {
         true
     }
-    fn update(&mut self) -> iqrl_learner::Result<Vec<(String, f64)>> {
-        Ok(Vec::new())
+    fn update(&mut self, _want_stats: bool) -> iqrl_learner::Result<Option<Vec<(String, f64)>>> {
+        Ok(None)
     }
     fn acting_weights(&mut self) -> iqrl_learner::Result<Vec<u8>> {
         self.version += 1;
