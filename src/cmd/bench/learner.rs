@@ -117,6 +117,7 @@ fn bench_task(
         None => None,
     };
     ours.run(a.warmup)?;
+    println!("host replay sampling: {:.0} us per batch", ours.sample_micros(200)?);
     let (mut mine, mut theirs) = (Vec::new(), Vec::new());
     for round in 1..=a.rounds {
         let u = ours.timed(a.updates)?;
@@ -215,6 +216,20 @@ impl Ours {
         let start = Instant::now();
         self.run(n)?;
         Ok(n as f64 / start.elapsed().as_secs_f64())
+    }
+
+    /// Mean microseconds of sampling one batch on the host (what the device waits for
+    /// only if the update is faster than it).
+    fn sample_micros(&mut self, n: u32) -> anyhow::Result<f64> {
+        let cfg = self.agent.config().clone();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let start = Instant::now();
+        for _ in 0..n {
+            let b =
+                self.replay.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng)?;
+            std::hint::black_box(b);
+        }
+        Ok(start.elapsed().as_secs_f64() * 1e6 / n as f64)
     }
 
     /// ` gpu_mem_mib=<peak allocated>` on CUDA, empty on CPU.
