@@ -26,7 +26,7 @@ use crate::error::{LearnerError, Result};
 use crate::replay::Batch;
 use crate::torch_ext::{self, CudaGraph};
 
-/// Eager updates on the side stream before capturing.
+/// Eager updates on the side stream before capturing (at least `actor_update_freq`).
 pub const WARMUP_UPDATES: u32 = 3;
 
 /// One captured update and the statistics tensors it writes.
@@ -73,7 +73,9 @@ impl Agent {
             self.graphs.side_stream = true;
         }
         if self.graphs.captured.is_none() {
-            if self.graphs.warmup_done < WARMUP_UPDATES {
+            // Both phases run eagerly before capture, so every gradient tensor exists.
+            let warmup = WARMUP_UPDATES.max(self.cfg.td3.actor_update_freq);
+            if self.graphs.warmup_done < warmup {
                 self.graphs.warmup_done += 1;
                 return Ok(self.update_on(batch));
             }
