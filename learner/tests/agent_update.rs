@@ -98,19 +98,25 @@ fn optimised_update_equals_reference_paper_config() {
     same_updates(&small_cfg());
 }
 
-/// The CUDA path (issue 8): on a GPU the optimised update runs on the device and agrees
-/// with the reference there; without one the test says why it did nothing.
-#[test]
-fn cuda_update_equals_reference_when_a_gpu_is_present() {
+/// The small config on CUDA, or `None` after printing why a CUDA test does nothing.
+fn cuda_cfg_or_skip() -> Option<Config> {
     if !tch::Cuda::is_available() {
         eprintln!(
             "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
         );
-        return;
+        return None;
     }
-    let _guard = lock();
     let mut cfg = small_cfg();
     cfg.system.device = "cuda".into();
+    Some(cfg)
+}
+
+/// The CUDA path (issue 8): on a GPU the optimised update runs on the device and agrees
+/// with the reference there; without one the test says why it did nothing.
+#[test]
+fn cuda_update_equals_reference_when_a_gpu_is_present() {
+    let Some(cfg) = cuda_cfg_or_skip() else { return };
+    let _guard = lock();
     // cuBLAS may reorder sums between the two paths: a looser tolerance than on CPU.
     same_updates_on(&cfg, Device::Cuda(0), 1e-4);
 }
@@ -120,15 +126,8 @@ fn cuda_update_equals_reference_when_a_gpu_is_present() {
 /// and weights as eager updates; without a GPU the test says why it did nothing.
 #[test]
 fn cuda_graph_updates_equal_eager_updates_when_a_gpu_is_present() {
-    if !tch::Cuda::is_available() {
-        eprintln!(
-            "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
-        );
-        return;
-    }
+    let Some(mut cfg) = cuda_cfg_or_skip() else { return };
     let _guard = lock();
-    let mut cfg = small_cfg();
-    cfg.system.device = "cuda".into();
     cfg.system.cuda_graphs = true;
     // Target-policy noise off: graphs and eager draw from the generator at different
     // offsets, and the comparison is of the arithmetic.
