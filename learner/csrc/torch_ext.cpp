@@ -118,6 +118,14 @@ char* iqrl_clip_grad_norm(Tensor** params, int n, double max_norm, Tensor** out)
   })
 }
 
+// Drops the gradients of `params` (PyTorch's `zero_grad(set_to_none=True)`): the next
+// backward then stores its gradient tensors instead of adding them into zeroed ones.
+char* iqrl_grads_to_none(Tensor** params, int n) {
+  IQRL_GUARD({
+    for (int i = 0; i < n; ++i) params[i]->mutable_grad().reset();
+  })
+}
+
 // `target[i] <- target[i] + weight * (online[i] - target[i])` for all i, one multi-tensor op.
 char* iqrl_foreach_lerp(Tensor** targets, Tensor** online, int n, double weight) {
   IQRL_GUARD({

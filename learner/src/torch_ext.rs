@@ -2,6 +2,7 @@
 //!
 //! - [`fused_adamw`]: one multi-tensor Adam(W) step (`at::_fused_adamw_`), CPU and CUDA;
 //! - [`clip_grad_norm`], [`foreach_lerp`]: multi-tensor gradient clipping and Polyak steps;
+//! - [`grads_to_none`]: `zero_grad(set_to_none=True)`;
 //! - [`pin_memory`]: page-locked host copies for asynchronous host-to-GPU copies;
 //! - [`CudaGraph`], [`use_side_stream`], [`cuda_synchronize`], [`cuda_peak_memory`]: CUDA
 //!   graphs and memory statistics, present when libtorch has CUDA (`cfg(iqrl_cuda)`, set
@@ -36,6 +37,7 @@ extern "C" {
         max_norm: f64,
         out: *mut Raw,
     ) -> *mut c_char;
+    fn iqrl_grads_to_none(params: *const Raw, n: c_int) -> *mut c_char;
     fn iqrl_pin_memory(t: Raw, out: *mut Raw) -> *mut c_char;
     fn iqrl_foreach_lerp(targets: *const Raw, online: *const Raw, n: c_int, w: f64) -> *mut c_char;
 }
@@ -122,6 +124,13 @@ pub fn foreach_lerp(targets: &[Tensor], online: &[Tensor], weight: f64) -> Resul
     let (t, o) = (raw(targets), raw(online));
     // SAFETY: live tensors of the borrowed slices.
     check(unsafe { iqrl_foreach_lerp(t.as_ptr(), o.as_ptr(), t.len() as c_int, weight) })
+}
+
+/// Drops the gradients of `params` (PyTorch's `zero_grad(set_to_none=True)`).
+pub fn grads_to_none(params: &[Tensor]) -> Result<(), TchError> {
+    let p = raw(params);
+    // SAFETY: live tensors of the borrowed slice.
+    check(unsafe { iqrl_grads_to_none(p.as_ptr(), p.len() as c_int) })
 }
 
 /// A copy of the CPU tensor `t` in pinned host memory (for asynchronous copies to a GPU).

@@ -14,6 +14,8 @@
 //!    counts, the random noise (the generator's offsets advance per replay), the
 //!    statistics (overwritten by each replay, read when logged).
 //!
+//! Gradients are zeroed in place inside the graphs instead of dropped (the eager
+//! default), so they keep the buffers the warm-up made.
 //! Capture records kernels without running them, so the host counters it advanced
 //! (updates, optimiser steps) are put back, and the captured updates happen on replay.
 //! Needs libtorch with CUDA ([`crate::torch_ext::has_cuda`]) and two critics (the
@@ -96,6 +98,9 @@ impl Agent {
     /// Captures the update without and with the actor step on a static copy of `batch`,
     /// then restores the host counters the captures advanced.
     fn capture(&mut self, batch: &Batch) -> Result<(Batch, Captured, Captured)> {
+        for (_, o) in self.optimisers_mut() {
+            o.keep_gradient_buffers();
+        }
         let fixed = batch.deep_clone();
         let updates = self.updates;
         let steps: Vec<u64> = self.optimisers_mut().iter().map(|(_, o)| o.steps()).collect();

@@ -34,6 +34,9 @@ pub struct Adam {
     eps: f64,
     /// Decoupled weight decay (AdamW); 0 is plain Adam.
     weight_decay: f64,
+    /// [`Self::zero_grad`] drops the gradients (the default) instead of zeroing them in
+    /// place; CUDA graphs need gradients that stay where they are.
+    grads_to_none: bool,
 }
 
 impl Adam {
@@ -58,6 +61,7 @@ impl Adam {
             beta2: 0.999,
             eps: 1e-8,
             weight_decay,
+            grads_to_none: true,
         }
     }
 
@@ -82,11 +86,24 @@ impl Adam {
         self.step = n;
     }
 
-    /// Zeroes the gradients of the parameters.
+    /// Clears the gradients before a backward pass: drops them (PyTorch's default
+    /// `set_to_none=True`: the backward then stores its gradients instead of adding them
+    /// into zeroed buffers, two passes over the parameters fewer), or with
+    /// [`Self::keep_gradient_buffers`] zeroes them in place.
     pub fn zero_grad(&mut self) {
+        if self.grads_to_none {
+            torch_ext::grads_to_none(&self.params).expect("dropping gradients");
+            return;
+        }
         for p in &mut self.params {
             p.zero_grad();
         }
+    }
+
+    /// From now on [`Self::zero_grad`] zeroes the gradient tensors in place, so that they
+    /// keep their memory (the static buffers of a CUDA graph).
+    pub fn keep_gradient_buffers(&mut self) {
+        self.grads_to_none = false;
     }
 
     /// Global L2 norm of the gradients, as a scalar tensor (no synchronisation).
