@@ -107,8 +107,21 @@ impl Agent {
         let one = |agent: &mut Self, actor_step: bool| -> Result<Captured> {
             let mut graph = CudaGraph::new().map_err(|e| graph_error("creation", e))?;
             graph.capture_begin().map_err(|e| graph_error("capture", e))?;
-            let stats = agent.update_impl(&fixed, false, actor_step);
-            graph.capture_end().map_err(|e| graph_error("capture", e))?;
+            // tch panics when an op fails, and an op that cannot be captured (one that
+            // synchronises) fails here: end the capture and report it as an error.
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                agent.update_impl(&fixed, false, actor_step)
+            }));
+            let ended = graph.capture_end();
+            let stats = run.map_err(|p| {
+                let msg = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "an op panicked".into());
+                graph_error("capture", tch::TchError::Torch(msg))
+            })?;
+            ended.map_err(|e| graph_error("capture", e))?;
             Ok(Captured { graph, stats })
         };
         let without = one(self, false)?;
