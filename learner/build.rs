@@ -24,7 +24,10 @@ fn cuda_include(libtorch: &Path) -> Option<PathBuf> {
         candidates.push(PathBuf::from(home).join("include"));
     }
     candidates.push(PathBuf::from("/usr/local/cuda/include"));
-    candidates.into_iter().find(|d| d.join("cuda_runtime_api.h").exists())
+    // The wheel's headers include crt/ (pip package nvidia-cuda-crt, in requirements.txt).
+    candidates
+        .into_iter()
+        .find(|d| d.join("cuda_runtime_api.h").exists() && d.join("crt/host_config.h").exists())
 }
 
 fn main() {
@@ -47,8 +50,15 @@ fn main() {
         .file("csrc/torch_ext.cpp");
     let has_cuda_lib = lib.join("libtorch_cuda.so").exists() && lib.join("libc10_cuda.so").exists();
     let cuda = if has_cuda_lib { cuda_include(&torch) } else { None };
-    if let Some(inc) = &cuda {
-        build.include(inc).define("IQRL_CUDA", None);
+    match &cuda {
+        Some(inc) => {
+            build.include(inc).define("IQRL_CUDA", None);
+        }
+        None if has_cuda_lib => println!(
+            "cargo:warning=libtorch has CUDA but no CUDA runtime headers (with crt/) were found \
+             (run scripts/setup, or set CUDA_HOME): building without CUDA graphs"
+        ),
+        None => {}
     }
     build.compile("iqrl_torch_ext");
     println!("cargo:rustc-link-search=native={}", lib.display());

@@ -2,7 +2,7 @@
 //!
 //! - [`fused_adamw`]: one multi-tensor Adam(W) step (`at::_fused_adamw_`), CPU and CUDA;
 //! - [`clip_grad_norm`], [`foreach_lerp`]: multi-tensor gradient clipping and Polyak steps;
-//! - [`grads_to_none`]: `zero_grad(set_to_none=True)`;
+//! - [`grads_to_none`]: drops gradients, as `zero_grad(set_to_none=True)` does;
 //! - [`pin_memory`]: page-locked host copies for asynchronous host-to-GPU copies;
 //! - [`CudaGraph`], [`use_side_stream`], [`cuda_synchronize`], [`cuda_peak_memory`]: CUDA
 //!   graphs and memory statistics, present when libtorch has CUDA (`cfg(iqrl_cuda)`, set
