@@ -11,6 +11,7 @@
 // is what tch's `C_tensor` pointer is.
 
 #include <ATen/ATen.h>
+#include <ATen/CPUGeneratorImpl.h>
 #include <c10/core/GradMode.h>
 
 #include <cstdlib>
@@ -131,6 +132,31 @@ char* iqrl_foreach_lerp(Tensor** targets, Tensor** online, int n, double weight)
   IQRL_GUARD({
     c10::NoGradGuard no_grad;
     at::_foreach_lerp_(list(targets, n), list(online, n), weight);
+  })
+}
+
+// The default random generator of `device` (-1: CPU, else that CUDA device).
+static at::Generator default_generator(int device) {
+  if (device < 0) return at::detail::getDefaultCPUGenerator();
+  return at::globalContext().defaultGenerator(at::Device(at::kCUDA, device));
+}
+
+// `*out` = the state of `device`'s default generator (a CPU uint8 tensor), so that a
+// checkpoint can continue the same random stream.
+char* iqrl_rng_state(int device, Tensor** out) {
+  IQRL_GUARD({
+    auto gen = default_generator(device);
+    std::lock_guard<std::mutex> lock(gen.mutex());
+    *out = new Tensor(gen.get_state());
+  })
+}
+
+// Sets `device`'s default generator to a state from `iqrl_rng_state`.
+char* iqrl_set_rng_state(int device, Tensor* state) {
+  IQRL_GUARD({
+    auto gen = default_generator(device);
+    std::lock_guard<std::mutex> lock(gen.mutex());
+    gen.set_state(*state);
   })
 }
 

@@ -11,9 +11,10 @@
 //! (replaced by rename too) names the newest one. A crash leaves either the old or the
 //! new checkpoint, never half of one.
 //!
-//! libtorch's own RNG (exploration and smoothing noise) is not saved: a restored agent
-//! reseeds it with `seed + updates`, so a resumed run is reproducible but not the
-//! continuation of the same noise stream.
+//! libtorch's own RNG (exploration and smoothing noise) is saved too (its CPU generator,
+//! and the CUDA one when the agent runs there), so a resumed agent continues the same
+//! noise stream; a checkpoint written before these were saved reseeds it with
+//! `seed + updates` instead.
 
 use std::collections::HashMap;
 use std::fs;
@@ -22,13 +23,14 @@ use std::path::{Path, PathBuf};
 
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::Tensor;
+use tch::{Device, Tensor};
 
 use iqrl_common::weights;
 
 use crate::agent::Agent;
 use crate::error::{LearnerError, Result};
 use crate::replay::ReplayBuffer;
+use crate::torch_ext;
 
 #[derive(Debug, Serialize, Deserialize)]
 struct State {
@@ -39,6 +41,27 @@ struct State {
     rng_word_pos: String,
     config: String,
     extra: serde_json::Value,
+    /// libtorch's CPU generator state, hex (absent in older checkpoints).
+    #[serde(default)]
+    torch_rng_cpu: String,
+    /// libtorch's CUDA generator state for the agent's device, hex (empty on CPU).
+    #[serde(default)]
+    torch_rng_cuda: String,
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Result<Vec<u8>> {
+    let bad = || LearnerError::Checkpoint("torch_rng: not a hex string".into());
+    if !s.len().is_multiple_of(2) {
+        return Err(bad());
+    }
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(s.get(i..i + 2).ok_or_else(bad)?, 16).map_err(|_| bad()))
+        .collect()
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
@@ -97,6 +120,11 @@ pub fn save(
     }
     let updates = agent.updates();
     let config = agent.config().to_toml_string();
+    let torch_rng_cpu = hex(&torch_ext::rng_state(Device::Cpu)?);
+    let torch_rng_cuda = match agent.device() {
+        d @ Device::Cuda(_) => hex(&torch_ext::rng_state(d)?),
+        _ => String::new(),
+    };
     let rng: &ChaCha8Rng = agent.rng_mut();
     let state = State {
         updates,
@@ -106,6 +134,8 @@ pub fn save(
         rng_word_pos: rng.get_word_pos().to_string(),
         config,
         extra: extra.clone(),
+        torch_rng_cpu,
+        torch_rng_cuda,
     };
     let json = serde_json::to_vec_pretty(&state).expect("state serialises");
     write_synced(&tmp.join("state.json"), &json)?;
@@ -179,6 +209,12 @@ pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option
         *rng = r;
     }
     tch::manual_seed((agent.config().train.seed + state.updates) as i64);
+    if !state.torch_rng_cpu.is_empty() {
+        torch_ext::set_rng_state(Device::Cpu, &unhex(&state.torch_rng_cpu)?)?;
+    }
+    if let (d @ Device::Cuda(_), false) = (agent.device(), state.torch_rng_cuda.is_empty()) {
+        torch_ext::set_rng_state(d, &unhex(&state.torch_rng_cuda)?)?;
+    }
     let rp = path.join("replay.bin");
     let replay = if rp.exists() {
         let mut f = std::io::BufReader::new(fs::File::open(&rp).map_err(io(&rp))?);

@@ -3,6 +3,7 @@
 //! - [`fused_adamw`]: one multi-tensor Adam(W) step (`at::_fused_adamw_`), CPU and CUDA;
 //! - [`clip_grad_norm`], [`foreach_lerp`]: multi-tensor gradient clipping and Polyak steps;
 //! - [`grads_to_none`]: drops gradients, as `zero_grad(set_to_none=True)` does;
+//! - [`rng_state`], [`set_rng_state`]: libtorch's generator state, for checkpoints;
 //! - [`pin_memory`]: page-locked host copies for asynchronous host-to-GPU copies;
 //! - [`CudaGraph`], [`use_side_stream`], [`cuda_synchronize`], [`cuda_peak_memory`]: CUDA
 //!   graphs and memory statistics, present when libtorch has CUDA (`cfg(iqrl_cuda)`, set
@@ -12,7 +13,7 @@
 
 use std::ffi::{c_char, c_int, CStr};
 
-use tch::{TchError, Tensor};
+use tch::{Device, TchError, Tensor};
 
 type Raw = *mut torch_sys::C_tensor;
 
@@ -37,6 +38,8 @@ extern "C" {
         max_norm: f64,
         out: *mut Raw,
     ) -> *mut c_char;
+    fn iqrl_rng_state(device: c_int, out: *mut Raw) -> *mut c_char;
+    fn iqrl_set_rng_state(device: c_int, state: Raw) -> *mut c_char;
     fn iqrl_grads_to_none(params: *const Raw, n: c_int) -> *mut c_char;
     fn iqrl_pin_memory(t: Raw, out: *mut Raw) -> *mut c_char;
     fn iqrl_foreach_lerp(targets: *const Raw, online: *const Raw, n: c_int, w: f64) -> *mut c_char;
@@ -124,6 +127,31 @@ pub fn foreach_lerp(targets: &[Tensor], online: &[Tensor], weight: f64) -> Resul
     let (t, o) = (raw(targets), raw(online));
     // SAFETY: live tensors of the borrowed slices.
     check(unsafe { iqrl_foreach_lerp(t.as_ptr(), o.as_ptr(), t.len() as c_int, weight) })
+}
+
+fn device_code(device: Device) -> c_int {
+    match device {
+        Device::Cuda(i) => i as c_int,
+        _ => -1,
+    }
+}
+
+/// The state of libtorch's default random generator for `device` (CPU or a CUDA device),
+/// as bytes (what [`set_rng_state`] takes back).
+pub fn rng_state(device: Device) -> Result<Vec<u8>, TchError> {
+    let mut out: Raw = std::ptr::null_mut();
+    // SAFETY: on success `out` is a new `at::Tensor*` (uint8, CPU) that we own.
+    check(unsafe { iqrl_rng_state(device_code(device), &mut out) })?;
+    let t = unsafe { Tensor::from_ptr(out) };
+    Vec::<u8>::try_from(&t)
+}
+
+/// Restores a state from [`rng_state`] into `device`'s default generator. A state of
+/// the wrong size (another libtorch or device kind) is an error from libtorch.
+pub fn set_rng_state(device: Device, state: &[u8]) -> Result<(), TchError> {
+    let t = Tensor::from_slice(state);
+    // SAFETY: a live tensor; libtorch copies the state.
+    check(unsafe { iqrl_set_rng_state(device_code(device), t.as_ptr() as Raw) })
 }
 
 /// Drops the gradients of `params` (PyTorch's `zero_grad(set_to_none=True)`).

@@ -310,6 +310,34 @@ fn fsq_latent_has_full_rank_at_initialisation() {
     assert!(lo > 0.0 && hi <= 100.0 && mean >= lo && mean <= hi);
 }
 
+/// A resumed agent continues libtorch's noise stream: its next update (smoothing noise
+/// and all) equals the next update of the agent that wrote the checkpoint.
+#[test]
+fn resumed_agent_continues_the_noise_stream() {
+    let _guard = lock();
+    let cfg = small_cfg();
+    let r = replay(&cfg);
+    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    for _ in 0..3 {
+        a.update(&r).unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path =
+        iqrl_learner::checkpoint::save(dir.path(), &mut a, &serde_json::json!({}), None).unwrap();
+    let sa: Vec<_> = (0..2).map(|_| a.update(&r).unwrap().values()).collect();
+    // A new agent reseeds libtorch's generator; loading must bring the saved state back.
+    let mut b = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    iqrl_learner::checkpoint::load(&path, &mut b).unwrap();
+    let sb: Vec<_> = (0..2).map(|_| b.update(&r).unwrap().values()).collect();
+    assert_eq!(format!("{sa:?}"), format!("{sb:?}"));
+    // And the noise does matter: without the restore the updates differ.
+    let mut c = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    iqrl_learner::checkpoint::load(&path, &mut c).unwrap();
+    tch::manual_seed(12345);
+    let sc = c.update(&r).unwrap().values();
+    assert_ne!(format!("{:?}", sa[0]), format!("{sc:?}"));
+}
+
 #[test]
 fn checkpoint_round_trip_restores_networks_and_optimisers() {
     let _guard = lock();
