@@ -310,6 +310,14 @@ fn fsq_latent_has_full_rank_at_initialisation() {
     assert!(lo > 0.0 && hi <= 100.0 && mean >= lo && mean <= hi);
 }
 
+fn agent_after_three_updates(cfg: &Config, r: &ReplayBuffer) -> Agent {
+    let mut a = Agent::new(cfg, &dims(), Device::Cpu).unwrap();
+    for _ in 0..3 {
+        a.update(r).unwrap();
+    }
+    a
+}
+
 /// A resumed agent continues libtorch's noise stream: its next update (smoothing noise
 /// and all) equals the next update of the agent that wrote the checkpoint.
 #[test]
@@ -317,10 +325,7 @@ fn resumed_agent_continues_the_noise_stream() {
     let _guard = lock();
     let cfg = small_cfg();
     let r = replay(&cfg);
-    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
-    for _ in 0..3 {
-        a.update(&r).unwrap();
-    }
+    let mut a = agent_after_three_updates(&cfg, &r);
     let dir = tempfile::tempdir().unwrap();
     let path =
         iqrl_learner::checkpoint::save(dir.path(), &mut a, &serde_json::json!({}), None).unwrap();
@@ -343,10 +348,7 @@ fn checkpoint_round_trip_restores_networks_and_optimisers() {
     let _guard = lock();
     let cfg = small_cfg();
     let r = replay(&cfg);
-    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
-    for _ in 0..3 {
-        a.update(&r).unwrap();
-    }
+    let mut a = agent_after_three_updates(&cfg, &r);
     let dir = tempfile::tempdir().unwrap();
     let extra = serde_json::json!({"env_step": 42});
     let path = iqrl_learner::checkpoint::save(dir.path(), &mut a, &extra, Some(&r)).unwrap();
