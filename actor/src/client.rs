@@ -449,7 +449,12 @@ async fn ingest_loop(shared: Arc<Shared>, first: Client) {
             Ok(()) => return,
             Err(s) if is_permanent(&s) => return fail(&shared, status_text(&s)),
             Err(s) => {
-                if shared.counters.lock().expect("not poisoned").done {
+                // Done and nothing unacknowledged: no reason to reconnect. With chunks
+                // still pending (a session lost after the last insert), reconnect so that
+                // the learner acknowledges them (it answers resends of stored chunks);
+                // `Link::flush` bounds how long the actor waits for that.
+                let done = shared.counters.lock().expect("not poisoned").done;
+                if done && shared.outbox.lock().expect("not poisoned").pending.is_empty() {
                     return;
                 }
                 let d = backoff.delay();
