@@ -11,21 +11,11 @@ use std::process::Command;
 fn local_with_one_actor_learns_cartpole_balance() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let sets = [
-        "td3.mlp_dims=[128, 128]",
-        "encoder.dynamics_mlp_dims=[128, 128]",
-        "encoder.mlp_dims=[128]",
-        "encoder.latent_dim=32",
-        "td3.batch_size=128",
-        "train.random_episodes=2",
-        "explore.decay_episodes=10",
-        "td3.n_step=3",
-        "train.eval_every_episodes=4",
-        "system.torch_threads=1",
-        "system.device=\"cpu\"",
-    ];
+    // A bare `iqrl local` (cartpole-balance with its quick settings, src/cmd/local.rs),
+    // evaluated a little more often, on the CPU.
+    let sets = ["train.eval_every_episodes=4", "system.device=\"cpu\""];
     let mut c = Command::new(env!("CARGO_BIN_EXE_iqrl"));
-    c.args(["local", "--task", "cartpole-balance", "--actors", "1", "--env-steps", "40000"]);
+    c.args(["local", "--actors", "1", "--env-steps", "40000"]);
     c.arg("--run-dir").arg(&run).args(["--progress-every", "30"]);
     for s in sets {
         c.args(["--set", s]);

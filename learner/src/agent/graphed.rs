@@ -86,6 +86,8 @@ impl Agent {
         }
         let actor_step = self.next_update_steps_actor();
         let (fixed, without, with) = self.graphs.captured.as_mut().expect("captured above");
+        // A device-to-device copy behind the batch's asynchronous upload; copying from
+        // host memory straight into `fixed` would block unless done the same way.
         fixed.copy_from(batch);
         let run = if actor_step { with } else { without };
         run.graph.replay().map_err(|e| graph_error("replay", e))?;

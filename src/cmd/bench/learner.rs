@@ -113,7 +113,9 @@ fn bench_task(
     );
     let mut ours = Ours::new(cfg, obs, act)?;
     let mut peer = match &a.peer {
-        Some(python) => Some(Peer::start(python, &a.peer_script, a, cfg, obs, act)?),
+        Some(python) => {
+            Some(Peer::start(python, &a.peer_script, a, cfg, ours.agent.device(), obs, act)?)
+        }
         None => None,
     };
     ours.run(a.warmup)?;
@@ -263,20 +265,17 @@ impl Peer {
         script: &str,
         a: &BenchLearnerArgs,
         cfg: &Config,
+        device: tch::Device,
         obs: usize,
         act: usize,
     ) -> anyhow::Result<Self> {
         if !std::path::Path::new(script).exists() {
             bail!("peer script {script} not found; run from the repository root or pass --peer-script");
         }
-        let device = if a.device.starts_with("cuda") || a.device == "auto" {
-            if a.device == "auto" {
-                "cuda".to_string()
-            } else {
-                a.device.clone()
-            }
-        } else {
-            "cpu".to_string()
+        // The device ours resolved to, so that `auto` means the same on both sides.
+        let device = match device {
+            tch::Device::Cuda(i) => format!("cuda:{i}"),
+            _ => "cpu".to_string(),
         };
         let mut child = Command::new(python)
             .arg(script)
