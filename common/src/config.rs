@@ -164,6 +164,22 @@ pub struct SystemConfig {
     /// and replay them: no per-kernel launch cost. Experimental: not yet measured on a GPU
     /// (BENCHMARKS.md); ignored on CPU.
     pub cuda_graphs: bool,
+    /// Where replay batches are sampled: "host", "device" (a copy of the replay in device
+    /// memory, sampled with tensor ops and captured with the update by `cuda_graphs`), or
+    /// "auto" (device when the update is CUDA-graphed, else host).
+    pub replay_sampling: ReplaySampling,
+}
+
+/// Where replay batches are sampled (`system.replay_sampling`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplaySampling {
+    /// On the device when the update runs as CUDA graphs, on the host otherwise.
+    Auto,
+    /// On the host, then one copy of the batch to the device.
+    Host,
+    /// From a copy of the replay in device memory.
+    Device,
 }
 
 impl Default for TrainConfig {
@@ -238,6 +254,7 @@ impl Default for SystemConfig {
             log_every_updates: 1000,
             envs_per_actor: 1,
             cuda_graphs: false,
+            replay_sampling: ReplaySampling::Auto,
         }
     }
 }

@@ -2,7 +2,8 @@
 //! trainer and the learner service.
 //!
 //! - [`agent`]: the iQRL agent (encoder, dynamics, TD3) and its update step, Eq. (5)-(7).
-//! - [`replay`]: the replay buffer (each observation stored once, window sampling).
+//! - [`replay`]: the replay buffer (each observation stored once, window sampling) and
+//!   its device copy that samples batches with tensor ops (inside CUDA graphs).
 //! - [`diagnostics`]: rank of the latent, active codebook, Q statistics.
 //! - [`schedule`]: the exploration noise schedule.
 //! - [`checkpoint`]: atomic checkpoints of everything a run needs to resume.

@@ -209,7 +209,7 @@ mod sync {
                     let k = self.env.num_envs() as f64;
                     let n = (agent_steps as f64 * k * t.utd).round() as u64;
                     for _ in 0..n {
-                        let stats = self.agent.update(&self.replay)?;
+                        let stats = self.agent.update(&mut self.replay)?;
                         if stats.updates % self.cfg.system.log_every_updates.max(1) == 0 {
                             self.log_train(&stats)?;
                         }

@@ -3,61 +3,16 @@
 //! step, the consistency loss ignores what follows an episode's end, the latent has
 //! full rank at initialisation with FSQ, and the agent's weights round-trip a checkpoint.
 
+mod support;
+
 use iqrl_common::config::{Config, LossSign};
-use iqrl_learner::agent::{polyak, replay_window, Agent, AgentDims};
+use iqrl_learner::agent::{polyak, Agent};
 use iqrl_learner::diagnostics::latent_diagnostics;
 use iqrl_learner::replay::{Batch, ReplayBuffer};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use support::{cuda_cfg_or_skip, dims, lock, replay, small_cfg};
 use tch::{nn, Device, Kind, Tensor};
-
-/// libtorch's RNG is global and the tests of this file run on parallel threads: each
-/// test holds this lock so that agents built "with the same seed" really get the same
-/// weights and noise.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn lock() -> std::sync::MutexGuard<'static, ()> {
-    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn small_cfg() -> Config {
-    let mut c = Config::default();
-    c.encoder.latent_dim = 32;
-    c.encoder.mlp_dims = vec![64];
-    c.encoder.dynamics_mlp_dims = vec![64, 64];
-    c.td3.mlp_dims = vec![64, 64];
-    c.td3.batch_size = 32;
-    c
-}
-
-fn dims() -> AgentDims {
-    AgentDims {
-        obs_dim: 7,
-        action_dim: 3,
-        action_low: vec![-1.0, -2.0, 0.0],
-        action_high: vec![1.0, 2.0, 1.0],
-    }
-}
-
-/// A replay with a few synthetic episodes of 50 steps (some ending early by termination).
-fn replay(cfg: &Config) -> ReplayBuffer {
-    let d = dims();
-    let mut r = ReplayBuffer::new(10_000, d.obs_dim, d.action_dim, replay_window(cfg));
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    for ep in 0..6u64 {
-        let mut o: Vec<f32> = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        r.begin_episode(ep % 2, &o).unwrap();
-        let len = if ep == 3 { 20 } else { 50 };
-        for t in 0..len {
-            let a: Vec<f32> = (0..d.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-            o = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let end = t + 1 == len;
-            r.push(ep % 2, &a, rng.random_range(0.0..1.0), &o, end && ep == 3, end && ep != 3)
-                .unwrap();
-        }
-    }
-    r
-}
 
 fn values(stats: &iqrl_learner::agent::UpdateStats) -> Vec<(&'static str, f64)> {
     stats.values()
@@ -96,19 +51,6 @@ fn same_updates_on(cfg: &Config, device: Device, tol: f64) {
 fn optimised_update_equals_reference_paper_config() {
     let _guard = lock();
     same_updates(&small_cfg());
-}
-
-/// The small config on CUDA, or `None` after printing why a CUDA test does nothing.
-fn cuda_cfg_or_skip() -> Option<Config> {
-    if !tch::Cuda::is_available() {
-        eprintln!(
-            "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
-        );
-        return None;
-    }
-    let mut cfg = small_cfg();
-    cfg.system.device = "cuda".into();
-    Some(cfg)
 }
 
 /// The CUDA path (issue 8): on a GPU the optimised update runs on the device and agrees
@@ -209,12 +151,12 @@ fn polyak_moves_target_by_exactly_tau() {
 fn momentum_encoder_moves_by_tau_each_update() {
     let _guard = lock();
     let cfg = small_cfg();
-    let r = replay(&cfg);
+    let mut r = replay(&cfg);
     let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     let tau = cfg.encoder.tau;
     for _ in 0..2 {
         let target_before = snapshot(store(&a, "encoder_target"));
-        a.update(&r).unwrap();
+        a.update(&mut r).unwrap();
         let online_after = store(&a, "rep").variables();
         let target_after = store(&a, "encoder_target").variables();
         let mut moved = false;
@@ -233,13 +175,13 @@ fn actor_and_td3_targets_update_every_second_step() {
     let _guard = lock();
     let cfg = small_cfg();
     assert_eq!(cfg.td3.actor_update_freq, 2);
-    let r = replay(&cfg);
+    let mut r = replay(&cfg);
     let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     for step in 1..=4u64 {
         let actor = snapshot(store(&a, "actor"));
         let critic_target = snapshot(store(&a, "critic_target"));
         let critic = snapshot(store(&a, "critic"));
-        let s = a.update(&r).unwrap();
+        let s = a.update(&mut r).unwrap();
         let changed = |before: &[(String, Tensor)], role: &str| {
             let now = store(&a, role).variables();
             before.iter().any(|(n, t)| !t.equal(&now[n]))
@@ -310,7 +252,7 @@ fn fsq_latent_has_full_rank_at_initialisation() {
     assert!(lo > 0.0 && hi <= 100.0 && mean >= lo && mean <= hi);
 }
 
-fn agent_after_three_updates(cfg: &Config, r: &ReplayBuffer) -> Agent {
+fn agent_after_three_updates(cfg: &Config, r: &mut ReplayBuffer) -> Agent {
     let mut a = Agent::new(cfg, &dims(), Device::Cpu).unwrap();
     for _ in 0..3 {
         a.update(r).unwrap();
@@ -324,22 +266,22 @@ fn agent_after_three_updates(cfg: &Config, r: &ReplayBuffer) -> Agent {
 fn resumed_agent_continues_the_noise_stream() {
     let _guard = lock();
     let cfg = small_cfg();
-    let r = replay(&cfg);
-    let mut a = agent_after_three_updates(&cfg, &r);
+    let mut r = replay(&cfg);
+    let mut a = agent_after_three_updates(&cfg, &mut r);
     let dir = tempfile::tempdir().unwrap();
     let path =
         iqrl_learner::checkpoint::save(dir.path(), &mut a, &serde_json::json!({}), None).unwrap();
-    let sa: Vec<_> = (0..2).map(|_| a.update(&r).unwrap().values()).collect();
+    let sa: Vec<_> = (0..2).map(|_| a.update(&mut r).unwrap().values()).collect();
     // A new agent reseeds libtorch's generator; loading must bring the saved state back.
     let mut b = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     iqrl_learner::checkpoint::load(&path, &mut b).unwrap();
-    let sb: Vec<_> = (0..2).map(|_| b.update(&r).unwrap().values()).collect();
+    let sb: Vec<_> = (0..2).map(|_| b.update(&mut r).unwrap().values()).collect();
     assert_eq!(format!("{sa:?}"), format!("{sb:?}"));
     // And the noise does matter: without the restore the updates differ.
     let mut c = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     iqrl_learner::checkpoint::load(&path, &mut c).unwrap();
     tch::manual_seed(12345);
-    let sc = c.update(&r).unwrap().values();
+    let sc = c.update(&mut r).unwrap().values();
     assert_ne!(format!("{:?}", sa[0]), format!("{sc:?}"));
 }
 
@@ -347,8 +289,8 @@ fn resumed_agent_continues_the_noise_stream() {
 fn checkpoint_round_trip_restores_networks_and_optimisers() {
     let _guard = lock();
     let cfg = small_cfg();
-    let r = replay(&cfg);
-    let mut a = agent_after_three_updates(&cfg, &r);
+    let mut r = replay(&cfg);
+    let mut a = agent_after_three_updates(&cfg, &mut r);
     let dir = tempfile::tempdir().unwrap();
     let extra = serde_json::json!({"env_step": 42});
     let path = iqrl_learner::checkpoint::save(dir.path(), &mut a, &extra, Some(&r)).unwrap();
@@ -366,9 +308,9 @@ fn checkpoint_round_trip_restores_networks_and_optimisers() {
     }
     // Same next update: the optimiser moments and the sampling RNG came back too.
     tch::manual_seed(9);
-    let sa = a.update(&r).unwrap().values();
+    let sa = a.update(&mut r).unwrap().values();
     tch::manual_seed(9);
-    let sb = b.update(&r).unwrap().values();
+    let sb = b.update(&mut r).unwrap().values();
     assert_eq!(format!("{sa:?}"), format!("{sb:?}"));
     // Acting weights load into an actor-side ActingPolicy by name.
     let mut vs = nn::VarStore::new(Device::Cpu);

@@ -8,11 +8,14 @@
 //!    default stream), and [`WARMUP_UPDATES`] eager updates run there first so that
 //!    cuBLAS workspaces, autograd's device thread and every gradient tensor exist;
 //! 2. two graphs are captured, one update without and one with the actor step (TD3's
-//!    delayed policy update), against a static batch whose tensors never move;
-//! 3. each update then copies the sampled batch into the static one and replays the
-//!    graph of its phase. Everything a replay depends on lives on the device: Adam's step
-//!    counts, the random noise (the generator's offsets advance per replay), the
-//!    statistics (overwritten by each replay, read when logged).
+//!    delayed policy update). With host sampling they read a static batch whose tensors
+//!    never move; with a [`crate::replay::DeviceReplay`] the sampling itself is captured
+//!    (it reads the replay's tensors in place, and its draw advances the generator);
+//! 3. each update then copies the sampled batch into the static one (or only syncs the
+//!    device replay) and replays the graph of its phase. Everything a replay depends on
+//!    lives on the device: Adam's step counts, the random noise and window starts (the
+//!    generator's offsets advance per replay), the statistics (overwritten by each
+//!    replay, read when logged).
 //!
 //! Gradients are zeroed in place inside the graphs instead of dropped (the eager
 //! default), so they keep the buffers the warm-up made.
@@ -38,14 +41,31 @@ struct Captured {
     stats: UpdateStats,
 }
 
+/// Where a graphed update's batch comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum BatchSource<'a> {
+    /// Sampled already (on the host, then uploaded): copied into the static batch.
+    Given(&'a Batch),
+    /// Sampled inside the graph from the agent's synced device replay.
+    DeviceReplay,
+}
+
 /// The graphed-update state of an agent.
 #[derive(Debug, Default)]
 pub(super) struct Graphs {
     /// Whether this thread's current stream is the side stream.
     side_stream: bool,
     warmup_done: u32,
-    /// `(static batch, without actor step, with actor step)` once captured.
-    captured: Option<(Batch, Captured, Captured)>,
+    /// `(static batch of a given source, without actor step, with actor step)` once
+    /// captured.
+    captured: Option<(Option<Batch>, Captured, Captured)>,
+}
+
+impl Graphs {
+    /// Drops the captured graphs (their inputs moved); the next update captures anew.
+    pub(super) fn forget_captures(&mut self) {
+        self.captured = None;
+    }
 }
 
 fn graph_error(what: &str, e: tch::TchError) -> LearnerError {
@@ -62,9 +82,14 @@ impl Agent {
             && self.critic.members() == 2
     }
 
-    /// One update on `batch` through the captured graphs (capturing them first, after the
-    /// warm-up updates). Only on CUDA; see the module docs.
+    /// One update on `batch` through the captured graphs; see [`Agent::update_graphed`].
     pub fn update_graphed_on(&mut self, batch: &Batch) -> Result<UpdateStats> {
+        self.update_graphed(BatchSource::Given(batch))
+    }
+
+    /// One update through the captured graphs (capturing them first, after the warm-up
+    /// updates), on a batch from `source`. Only on CUDA; see the module docs.
+    pub fn update_graphed(&mut self, source: BatchSource<'_>) -> Result<UpdateStats> {
         let Device::Cuda(index) = self.device else {
             return Err(LearnerError::Torch(tch::TchError::Torch(
                 "CUDA graphs need a CUDA device (system.device)".into(),
@@ -79,16 +104,30 @@ impl Agent {
             let warmup = WARMUP_UPDATES.max(self.cfg.td3.actor_update_freq);
             if self.graphs.warmup_done < warmup {
                 self.graphs.warmup_done += 1;
-                return Ok(self.update_on(batch));
+                return match source {
+                    BatchSource::Given(batch) => Ok(self.update_on(batch)),
+                    BatchSource::DeviceReplay => {
+                        let batch = self.sample_device_replay()?;
+                        Ok(self.update_on(&batch))
+                    }
+                };
             }
-            let captured = self.capture(batch)?;
+            let captured = self.capture(source)?;
             self.graphs.captured = Some(captured);
         }
         let actor_step = self.next_update_steps_actor();
         let (fixed, without, with) = self.graphs.captured.as_mut().expect("captured above");
-        // A device-to-device copy behind the batch's asynchronous upload; copying from
-        // host memory straight into `fixed` would block unless done the same way.
-        fixed.copy_from(batch);
+        match (fixed.as_mut(), source) {
+            // A device-to-device copy behind the batch's asynchronous upload; copying
+            // from host memory straight into `fixed` would block unless done the same way.
+            (Some(fixed), BatchSource::Given(batch)) => fixed.copy_from(batch),
+            (None, BatchSource::DeviceReplay) => {}
+            _ => {
+                return Err(LearnerError::Torch(tch::TchError::Torch(
+                    "CUDA graphs were captured for another batch source".into(),
+                )))
+            }
+        }
         let run = if actor_step { with } else { without };
         run.graph.replay().map_err(|e| graph_error("replay", e))?;
         let stats = run.stats.shallow_clone();
@@ -97,13 +136,17 @@ impl Agent {
         Ok(UpdateStats { updates: self.updates, ..stats })
     }
 
-    /// Captures the update without and with the actor step on a static copy of `batch`,
-    /// then restores the host counters the captures advanced.
-    fn capture(&mut self, batch: &Batch) -> Result<(Batch, Captured, Captured)> {
+    /// Captures the update without and with the actor step, on a static copy of a given
+    /// batch or sampling inside the graph, then restores the host counters the captures
+    /// advanced.
+    fn capture(&mut self, source: BatchSource<'_>) -> Result<(Option<Batch>, Captured, Captured)> {
         for (_, o) in self.optimisers_mut() {
             o.keep_gradient_buffers();
         }
-        let fixed = batch.deep_clone();
+        let fixed = match source {
+            BatchSource::Given(batch) => Some(batch.deep_clone()),
+            BatchSource::DeviceReplay => None,
+        };
         let updates = self.updates;
         let steps: Vec<u64> = self.optimisers_mut().iter().map(|(_, o)| o.steps()).collect();
         let one = |agent: &mut Self, actor_step: bool| -> Result<Captured> {
@@ -111,8 +154,11 @@ impl Agent {
             graph.capture_begin().map_err(|e| graph_error("capture", e))?;
             // tch panics when an op fails, and an op that cannot be captured (one that
             // synchronises) fails here: end the capture and report it as an error.
-            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                agent.update_impl(&fixed, false, actor_step)
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match &fixed {
+                Some(batch) => Ok(agent.update_impl(batch, false, actor_step)),
+                None => agent
+                    .sample_device_replay()
+                    .map(|batch| agent.update_impl(&batch, false, actor_step)),
             }));
             let ended = graph.capture_end();
             let stats = run.map_err(|p| {
@@ -122,7 +168,7 @@ impl Agent {
                     .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                     .unwrap_or_else(|| "an op panicked".into());
                 graph_error("capture", tch::TchError::Torch(msg))
-            })?;
+            })??;
             ended.map_err(|e| graph_error("capture", e))?;
             Ok(Captured { graph, stats })
         };

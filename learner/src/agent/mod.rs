@@ -26,14 +26,15 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use iqrl_common::config::{Config, LossSign, TargetEncoder};
+use iqrl_common::config::{Config, LossSign, ReplaySampling, TargetEncoder};
 use iqrl_common::nets::{Actor, CriticEnsemble, Dynamics, Encoder, LayerInit, Mlp};
 use iqrl_common::weights;
 
+pub use graphed::BatchSource;
 pub use optim::Adam;
 
-use crate::error::Result;
-use crate::replay::{Batch, ReplayBuffer};
+use crate::error::{LearnerError, Result};
+use crate::replay::{Batch, DeviceReplay, ReplayBuffer};
 
 /// What the agent needs to know about the environment.
 #[derive(Debug, Clone, PartialEq)]
@@ -181,6 +182,9 @@ pub struct Agent {
     rng: ChaCha8Rng,
     /// CUDA-graph state of [`Agent::update`] (`system.cuda_graphs`).
     graphs: graphed::Graphs,
+    /// The device copy of the replay that [`Agent::update`] samples from when
+    /// [`Agent::samples_on_device`] (built on first use).
+    device_replay: Option<DeviceReplay>,
 }
 
 fn pairs(target: &nn::VarStore, online: &nn::VarStore) -> Vec<(Tensor, Tensor)> {
@@ -289,6 +293,7 @@ impl Agent {
             updates: 0,
             rng: ChaCha8Rng::seed_from_u64(cfg.train.seed ^ 0x5eed_2e9a_1a7e_u64),
             graphs: graphed::Graphs::default(),
+            device_replay: None,
         })
     }
 
@@ -395,9 +400,49 @@ impl Agent {
         Ok(host.to_device(self.device, self.dims.obs_dim, self.dims.action_dim))
     }
 
-    /// One update on a freshly sampled batch (replay sampling included), through CUDA
-    /// graphs when [`Agent::uses_cuda_graphs`].
-    pub fn update(&mut self, replay: &ReplayBuffer) -> Result<UpdateStats> {
+    /// Whether [`Agent::update`] samples from a copy of the replay in device memory
+    /// (`system.replay_sampling`; `auto`: when the update is CUDA-graphed).
+    pub fn samples_on_device(&self) -> bool {
+        match self.cfg.system.replay_sampling {
+            ReplaySampling::Host => false,
+            ReplaySampling::Device => true,
+            ReplaySampling::Auto => self.uses_cuda_graphs(),
+        }
+    }
+
+    /// Brings the device copy of `replay` up to date, building it first when there is
+    /// none or the buffer's shape changed (a checkpoint's replay replaced it).
+    pub fn sync_device_replay(&mut self, replay: &mut ReplayBuffer) -> Result<&DeviceReplay> {
+        let gamma = self.cfg.td3.gamma;
+        if !self.device_replay.as_ref().is_some_and(|d| d.fits(replay, gamma)) {
+            // New device tensors: graphs that read the old ones must be captured anew.
+            self.graphs.forget_captures();
+            self.device_replay = Some(DeviceReplay::new(replay, gamma, self.device));
+        }
+        let d = self.device_replay.as_mut().expect("built above");
+        d.sync(replay)?;
+        Ok(d)
+    }
+
+    /// A batch sampled on the device from the last synced device replay.
+    fn sample_device_replay(&self) -> Result<Batch> {
+        let d = self.device_replay.as_ref().ok_or_else(|| {
+            LearnerError::Replay("no device replay yet: sync_device_replay first".into())
+        })?;
+        d.sample(self.cfg.td3.batch_size, self.cfg.td3.n_step)
+    }
+
+    /// One update on a freshly sampled batch (replay sampling included, on the host or
+    /// the device), through CUDA graphs when [`Agent::uses_cuda_graphs`].
+    pub fn update(&mut self, replay: &mut ReplayBuffer) -> Result<UpdateStats> {
+        if self.samples_on_device() {
+            self.sync_device_replay(replay)?;
+            if self.uses_cuda_graphs() {
+                return self.update_graphed(graphed::BatchSource::DeviceReplay);
+            }
+            let batch = self.sample_device_replay()?;
+            return Ok(self.update_on(&batch));
+        }
         let batch = self.sample(replay)?;
         if self.uses_cuda_graphs() {
             return self.update_graphed_on(&batch);

@@ -117,7 +117,7 @@ impl Backend for AgentBackend {
     }
 
     fn update(&mut self, want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>> {
-        let stats = self.agent.update(&self.replay)?;
+        let stats = self.agent.update(&mut self.replay)?;
         Ok(want_stats
             .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect()))
     }

@@ -4,7 +4,8 @@
 //!
 //! The replay is filled with synthetic episodes of the task's sizes (random
 //! observations, actions and rewards: the arithmetic of an update does not depend on
-//! the values). After `--warmup` untimed updates, `--rounds` rounds each time
+//! the values), and one more transition arrives before each update, as at UTD 1 (so a
+//! device replay copies what changed each time, as in a run). After `--warmup` untimed updates, `--rounds` rounds each time
 //! `--updates` updates of ours and then, with `--peer`, as many of the peer (a child
 //! process kept alive across rounds, `--serve` mode), so that both see the same machine
 //! load; the ratio is reported of the best rounds and of the medians.
@@ -17,7 +18,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use iqrl_common::config::Config;
 use iqrl_learner::agent::{replay_window, Agent, AgentDims};
-use iqrl_learner::replay::ReplayBuffer;
+use iqrl_learner::replay::{DeviceReplay, ReplayBuffer};
 use rand::{Rng, SeedableRng};
 
 use super::super::ConfigFlags;
@@ -101,7 +102,7 @@ fn bench_task(
 ) -> anyhow::Result<()> {
     let e = &cfg.encoder;
     println!(
-        "task {task}: obs {obs} act {act} latent {}x{} batch {} horizon {} n-step {} critics {} device {} cuda_graphs {}",
+        "task {task}: obs {obs} act {act} latent {}x{} batch {} horizon {} n-step {} critics {} device {} cuda_graphs {} replay_sampling {:?}",
         e.latent_dim,
         e.fsq_levels.len(),
         cfg.td3.batch_size,
@@ -110,6 +111,7 @@ fn bench_task(
         cfg.td3.num_critics,
         a.device,
         cfg.system.cuda_graphs,
+        cfg.system.replay_sampling,
     );
     let mut ours = Ours::new(cfg, obs, act)?;
     let mut peer = match &a.peer {
@@ -119,7 +121,13 @@ fn bench_task(
         None => None,
     };
     ours.run(a.warmup)?;
-    println!("host replay sampling: {:.0} us per batch", ours.sample_micros(200)?);
+    println!(
+        "replay sampled on the {}; one batch takes {:.0} us on the host, {:.0} us on the device \
+         (sync and sample, eager)",
+        if ours.agent.samples_on_device() { "device" } else { "host" },
+        ours.sample_micros(200)?,
+        ours.device_sample_micros(200)?
+    );
     let (mut mine, mut theirs) = (Vec::new(), Vec::new());
     for round in 1..=a.rounds {
         let u = ours.timed(a.updates)?;
@@ -175,6 +183,35 @@ fn median(v: &[f64]) -> f64 {
 struct Ours {
     agent: Agent,
     replay: ReplayBuffer,
+    /// The transitions that arrive between updates.
+    arrivals: Arrivals,
+}
+
+/// Synthetic transitions into stream 1 of a replay (episodes of 500 steps, truncated).
+struct Arrivals {
+    rng: rand_chacha::ChaCha8Rng,
+    /// Steps into the open episode (`None`: none open).
+    step: Option<u32>,
+}
+
+impl Arrivals {
+    fn push(&mut self, replay: &mut ReplayBuffer) -> anyhow::Result<()> {
+        let (obs, act) = (replay.obs_dim(), replay.action_dim());
+        let rng = &mut self.rng;
+        let mut v =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let t = match self.step {
+            Some(t) => t,
+            None => {
+                replay.begin_episode(1, &v(obs))?;
+                0
+            }
+        };
+        let (a, o) = (v(act), v(obs));
+        replay.push(1, &a, 0.5, &o, false, t == 499)?;
+        self.step = (t < 499).then_some(t + 1);
+        Ok(())
+    }
 }
 
 impl Ours {
@@ -199,14 +236,16 @@ impl Ours {
                 replay.push(0, &a, rng.random_range(0.0..1.0), &o, false, t == 499)?;
             }
         }
-        Ok(Self { agent, replay })
+        Ok(Self { agent, replay, arrivals: Arrivals { rng, step: None } })
     }
 
-    /// `n` updates, then waits for the device (reads one loss).
+    /// `n` updates (each after one new transition), then waits for the device (reads one
+    /// loss).
     fn run(&mut self, n: u64) -> anyhow::Result<()> {
         let mut last = None;
         for _ in 0..n {
-            last = Some(self.agent.update(&self.replay)?);
+            self.arrivals.push(&mut self.replay)?;
+            last = Some(self.agent.update(&mut self.replay)?);
         }
         if let Some(s) = &last {
             let _ = f64::try_from(&s.critic_loss);
@@ -230,6 +269,30 @@ impl Ours {
             let b =
                 self.replay.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng)?;
             std::hint::black_box(b);
+        }
+        Ok(start.elapsed().as_secs_f64() * 1e6 / n as f64)
+    }
+
+    /// Mean microseconds of syncing a device copy of the replay after one new transition
+    /// and sampling one batch from it, eagerly (with `cuda_graphs` the sampling is
+    /// captured instead), waiting for the device at the end.
+    fn device_sample_micros(&mut self, n: u32) -> anyhow::Result<f64> {
+        let cfg = self.agent.config().clone();
+        let device = self.agent.device();
+        // A copy of the buffer, so that the agent's own device copy stays in step.
+        let mut replay = self.replay.clone();
+        let mut arrivals = Arrivals { rng: rand_chacha::ChaCha8Rng::seed_from_u64(2), step: None };
+        let mut copy = DeviceReplay::new(&replay, cfg.td3.gamma, device);
+        copy.sync(&mut replay)?;
+        let start = Instant::now();
+        let mut last = None;
+        for _ in 0..n {
+            arrivals.push(&mut replay)?;
+            copy.sync(&mut replay)?;
+            last = Some(copy.sample(cfg.td3.batch_size, cfg.td3.n_step)?);
+        }
+        if let Some(b) = last {
+            let _ = f64::try_from(b.nstep_return.sum(tch::Kind::Float));
         }
         Ok(start.elapsed().as_secs_f64() * 1e6 / n as f64)
     }

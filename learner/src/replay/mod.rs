@@ -17,14 +17,22 @@
 //! (a time limit is not a terminal state).
 //!
 //! Capacity counts slots (about one per transition). Memory grows with what is held and
-//! reaches `capacity x (obs + act + 2) x 4` bytes plus 17 bytes of bookkeeping a slot.
+//! reaches `capacity x (obs + act + 2) x 4` bytes plus 17 bytes of bookkeeping a slot,
+//! and 8 bytes more a slot once a [`DeviceReplay`] mirrors the buffer (the READY list
+//! it samples from), plus the log of slots changed between two syncs.
 
 use std::collections::{HashMap, VecDeque};
 
 use rand::Rng;
-use tch::{Device, Kind, Tensor};
 
 use crate::error::{LearnerError, Result};
+
+mod batch;
+mod device;
+mod file;
+
+pub use batch::{Batch, HostBatch};
+pub use device::DeviceReplay;
 
 const HAS_TRANSITION: u8 = 1;
 const TERMINATED: u8 = 2;
@@ -41,106 +49,6 @@ struct Stream {
     current_stamp: u64,
     /// Slots (with stamps) that still wait for `L` transitions after them.
     pending: VecDeque<(usize, u64)>,
-}
-
-/// A sampled batch on the host, before it moves to the device. `L` = window length.
-#[derive(Debug, Clone, PartialEq)]
-pub struct HostBatch {
-    /// Windows in the batch, `B`.
-    pub batch_size: usize,
-    /// Window length `L`.
-    pub window: usize,
-    /// `[B, L + 1, obs]` observations `o_t .. o_{t+L}`.
-    pub obs: Vec<f32>,
-    /// `[B, L, act]` actions `a_t .. a_{t+L-1}` (zero after the end).
-    pub action: Vec<f32>,
-    /// `[B, L]` rewards `r_{t+1} .. r_{t+L}` (zero after the end).
-    pub reward: Vec<f32>,
-    /// `[B, L]` 1 where the transition belongs to the episode, 0 after its end.
-    pub valid: Vec<f32>,
-    /// `[B]` `sum_{k<n, not past the end} gamma^k r_{t+k+1}`.
-    pub nstep_return: Vec<f32>,
-    /// `[B]` `gamma^k` of the bootstrap term, 0 when the episode terminated first.
-    pub bootstrap_discount: Vec<f32>,
-    /// `[B]` index `k` in `0..=L` of the bootstrap observation `o_{t+k}` in the window.
-    pub bootstrap_index: Vec<i64>,
-}
-
-/// A sampled batch as tensors on the learner's device (shapes as in [`HostBatch`]).
-#[derive(Debug)]
-pub struct Batch {
-    /// `[B, L + 1, obs]`.
-    pub obs: Tensor,
-    /// `[B, L, act]`.
-    pub action: Tensor,
-    /// `[B, L]`.
-    pub reward: Tensor,
-    /// `[B, L]` transition mask.
-    pub valid: Tensor,
-    /// `[B]`.
-    pub nstep_return: Tensor,
-    /// `[B]`.
-    pub bootstrap_discount: Tensor,
-    /// `[B]` i64.
-    pub bootstrap_index: Tensor,
-}
-
-impl Batch {
-    /// A copy in new device memory.
-    pub fn deep_clone(&self) -> Self {
-        let c = |t: &Tensor| t.copy();
-        Self {
-            obs: c(&self.obs),
-            action: c(&self.action),
-            reward: c(&self.reward),
-            valid: c(&self.valid),
-            nstep_return: c(&self.nstep_return),
-            bootstrap_discount: c(&self.bootstrap_discount),
-            bootstrap_index: c(&self.bootstrap_index),
-        }
-    }
-
-    /// Copies `other` (same shapes) into this batch's tensors, which keep their memory
-    /// (the static inputs of a CUDA graph).
-    pub fn copy_from(&mut self, other: &Batch) {
-        tch::no_grad(|| {
-            self.obs.copy_(&other.obs);
-            self.action.copy_(&other.action);
-            self.reward.copy_(&other.reward);
-            self.valid.copy_(&other.valid);
-            self.nstep_return.copy_(&other.nstep_return);
-            self.bootstrap_discount.copy_(&other.bootstrap_discount);
-            self.bootstrap_index.copy_(&other.bootstrap_index);
-        });
-    }
-}
-
-impl HostBatch {
-    /// The batch as tensors on `device` (one host-to-device copy per field). On CUDA the
-    /// fields go through pinned memory and the copies are asynchronous, so the host can
-    /// sample the next batch while the device still runs this update (a copy from
-    /// pageable memory would wait for the stream).
-    pub fn to_device(&self, device: Device, obs_dim: usize, action_dim: usize) -> Batch {
-        let (b, l) = (self.batch_size as i64, self.window as i64);
-        let move_to = |t: Tensor| match device {
-            Device::Cuda(_) => crate::torch_ext::pin_memory(&t)
-                .expect("pinned host memory")
-                .to_device_(device, t.kind(), true, false),
-            _ => t.to_device(device),
-        };
-        let t = |v: &[f32], shape: &[i64]| move_to(Tensor::from_slice(v).view(shape));
-        Batch {
-            obs: t(&self.obs, &[b, l + 1, obs_dim as i64]),
-            action: t(&self.action, &[b, l, action_dim as i64]),
-            reward: t(&self.reward, &[b, l]),
-            valid: t(&self.valid, &[b, l]),
-            nstep_return: t(&self.nstep_return, &[b]),
-            bootstrap_discount: t(&self.bootstrap_discount, &[b]),
-            bootstrap_index: move_to(
-                Tensor::from_slice(&self.bootstrap_index).to_kind(Kind::Int64),
-            ),
-        }
-    }
 }
 
 /// The n-step parts of one window: `(return, bootstrap discount, bootstrap index)`.
@@ -182,6 +90,90 @@ pub struct ReplayBuffer {
     ready: usize,
     transitions: usize,
     streams: HashMap<u64, Stream>,
+    /// What changed since a [`DeviceReplay`] last copied the buffer (`None` until one
+    /// asks: a host-only run keeps no log).
+    mirror: Option<MirrorLog>,
+}
+
+/// The changes a device mirror has not copied yet, and the list of READY slots that it
+/// draws window starts from (uniform over a dense list needs no rejection loop, which a
+/// device cannot run without syncing).
+#[derive(Debug, Clone, Default)]
+struct MirrorLog {
+    /// The [`DeviceReplay`] this log is kept for (its id); another copy that asks gets a
+    /// full copy and the log from then on, so two copies never miss changes silently.
+    owner: u64,
+    /// Slots whose contents changed (with repeats).
+    slots: Vec<u32>,
+    /// The READY slots, in no order.
+    ready_list: Vec<u32>,
+    /// Each held slot's position in `ready_list` (`u32::MAX`: not in it).
+    ready_pos: Vec<u32>,
+    /// Positions of `ready_list` that changed (with repeats).
+    positions: Vec<u32>,
+    /// Everything is to be copied (tracking just began, or the log outgrew the ring).
+    full: bool,
+}
+
+impl MirrorLog {
+    fn from_flags(flags: &[u8], owner: u64) -> Self {
+        let ready_pos = vec![u32::MAX; flags.len()];
+        let mut log = Self { owner, full: true, ready_pos, ..Self::default() };
+        for (slot, f) in flags.iter().enumerate() {
+            if f & READY != 0 {
+                log.ready_pos[slot] = log.ready_list.len() as u32;
+                log.ready_list.push(slot as u32);
+            }
+        }
+        log
+    }
+
+    /// A changed slot; past `capacity` logged changes a full copy is cheaper.
+    fn touch(&mut self, slot: usize, capacity: usize) {
+        if self.full {
+            return;
+        }
+        self.slots.push(slot as u32);
+        if self.slots.len() > capacity {
+            self.full = true;
+            self.slots.clear();
+            self.positions.clear();
+        }
+    }
+
+    fn add_ready(&mut self, slot: usize) {
+        let p = self.ready_list.len();
+        self.ready_list.push(slot as u32);
+        self.ready_pos[slot] = p as u32;
+        if !self.full {
+            self.positions.push(p as u32);
+        }
+    }
+
+    /// Swap-removes `slot` from the list (the last entry takes its place).
+    fn remove_ready(&mut self, slot: usize) {
+        let p = self.ready_pos[slot] as usize;
+        self.ready_pos[slot] = u32::MAX;
+        let last = self.ready_list.pop().expect("a READY slot is listed");
+        if last as usize != slot {
+            self.ready_list[p] = last;
+            self.ready_pos[last as usize] = p as u32;
+            if !self.full {
+                self.positions.push(p as u32);
+            }
+        }
+    }
+}
+
+/// What a device mirror has to copy, from [`ReplayBuffer::take_changes`].
+#[derive(Debug)]
+pub(crate) struct Changes {
+    /// Copy every held slot and the whole READY list.
+    pub full: bool,
+    /// Changed slots, sorted, without repeats (empty when `full`).
+    pub slots: Vec<u32>,
+    /// Changed positions of the READY list below its length, sorted (empty when `full`).
+    pub positions: Vec<u32>,
 }
 
 impl ReplayBuffer {
@@ -204,7 +196,49 @@ impl ReplayBuffer {
             ready: 0,
             transitions: 0,
             streams: HashMap::new(),
+            mirror: None,
         }
+    }
+
+    /// Slots the ring holds at most.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Whether `slot` can start a window now.
+    pub fn is_ready(&self, slot: usize) -> bool {
+        self.flags.get(slot).is_some_and(|f| f & READY != 0)
+    }
+
+    /// The changes since the last call by the device copy `owner`; its first call (and
+    /// the first after a buffer was read from a file, or another copy asked) asks for a
+    /// full copy and starts the log.
+    pub(crate) fn take_changes(&mut self, owner: u64) -> Changes {
+        let log = match self.mirror.as_mut() {
+            Some(log) if log.owner == owner => log,
+            _ => {
+                self.mirror = Some(MirrorLog::from_flags(&self.flags, owner));
+                return Changes { full: true, slots: Vec::new(), positions: Vec::new() };
+            }
+        };
+        let full = std::mem::take(&mut log.full);
+        let mut slots = std::mem::take(&mut log.slots);
+        let mut positions = std::mem::take(&mut log.positions);
+        if full {
+            return Changes { full, slots: Vec::new(), positions: Vec::new() };
+        }
+        slots.sort_unstable();
+        slots.dedup();
+        let listed = log.ready_list.len() as u32;
+        positions.retain(|&p| p < listed);
+        positions.sort_unstable();
+        positions.dedup();
+        Changes { full, slots, positions }
+    }
+
+    /// The READY slots in the order a device mirror lists them (after [`Self::take_changes`]).
+    pub(crate) fn ready_list(&self) -> &[u32] {
+        self.mirror.as_ref().map_or(&[], |m| &m.ready_list)
     }
 
     /// Transitions held (slots with an action out of them).
@@ -245,6 +279,10 @@ impl ReplayBuffer {
             + self.flags.capacity()
             + self.next.capacity() * 4
             + self.stamp.capacity() * 8
+            + self.mirror.as_ref().map_or(0, |m| {
+                (m.ready_list.capacity() + m.ready_pos.capacity()) * 4
+                    + (m.slots.capacity() + m.positions.capacity()) * 4
+            })
     }
 
     /// Writes one observation into the next slot, overwriting the oldest when full.
@@ -268,10 +306,16 @@ impl ReplayBuffer {
             self.flags.push(0);
             self.next.push(0);
             self.stamp.push(stamp);
+            if let Some(log) = self.mirror.as_mut() {
+                log.ready_pos.push(u32::MAX);
+            }
         } else {
             let f = self.flags[slot];
             if f & READY != 0 {
                 self.ready -= 1;
+                if let Some(log) = self.mirror.as_mut() {
+                    log.remove_ready(slot);
+                }
             }
             if f & HAS_TRANSITION != 0 {
                 self.transitions -= 1;
@@ -280,6 +324,9 @@ impl ReplayBuffer {
             self.flags[slot] = 0;
             self.stamp[slot] = stamp;
         }
+        if let Some(log) = self.mirror.as_mut() {
+            log.touch(slot, self.capacity);
+        }
         (slot, stamp)
     }
 
@@ -287,6 +334,9 @@ impl ReplayBuffer {
         if self.stamp[slot] == stamp && self.flags[slot] & READY == 0 {
             self.flags[slot] |= READY;
             self.ready += 1;
+            if let Some(log) = self.mirror.as_mut() {
+                log.add_ready(slot);
+            }
         }
     }
 
@@ -350,6 +400,9 @@ impl ReplayBuffer {
         }
         self.flags[cur] = f;
         self.transitions += 1;
+        if let Some(log) = self.mirror.as_mut() {
+            log.touch(cur, self.capacity);
+        }
         let window = self.window;
         let st = self.streams.get_mut(&stream).expect("checked above");
         st.pending.push_back((cur, cur_stamp));
@@ -382,12 +435,33 @@ impl ReplayBuffer {
                 "nothing to sample yet: no window of complete transitions".into(),
             ));
         }
+        let held = self.flags.len();
+        // Rejection sampling: almost every slot is ready (all but the last L of each open
+        // episode and the final observation of each episode).
+        let starts: Vec<usize> = (0..batch_size)
+            .map(|_| loop {
+                let s = rng.random_range(0..held);
+                if self.flags[s] & READY != 0 {
+                    break s;
+                }
+            })
+            .collect();
+        self.sample_at(&starts, n_step, gamma)
+    }
+
+    /// The windows that start at `starts` (each a READY slot), as [`Self::sample`] fills
+    /// them.
+    pub fn sample_at(&self, starts: &[usize], n_step: usize, gamma: f64) -> Result<HostBatch> {
         if n_step > self.window {
             return Err(LearnerError::Replay(format!(
                 "n_step {n_step} is longer than the replay window {}",
                 self.window
             )));
         }
+        if let Some(s) = starts.iter().find(|&&s| !self.is_ready(s)) {
+            return Err(LearnerError::Replay(format!("slot {s} cannot start a window")));
+        }
+        let batch_size = starts.len();
         let (l, od, ad) = (self.window, self.obs_dim, self.action_dim);
         let mut out = HostBatch {
             batch_size,
@@ -400,17 +474,8 @@ impl ReplayBuffer {
             bootstrap_discount: Vec::with_capacity(batch_size),
             bootstrap_index: Vec::with_capacity(batch_size),
         };
-        let held = self.flags.len();
         let mut ends: Vec<Option<bool>> = vec![None; l];
-        for b in 0..batch_size {
-            // Rejection sampling: almost every slot is ready (all but the last L of
-            // each open episode and the final observation of each episode).
-            let start = loop {
-                let s = rng.random_range(0..held);
-                if self.flags[s] & READY != 0 {
-                    break s;
-                }
-            };
+        for (b, &start) in starts.iter().enumerate() {
             let mut slot = start;
             let mut ended = false;
             ends.iter_mut().for_each(|e| *e = None);
@@ -440,100 +505,5 @@ impl ReplayBuffer {
             out.bootstrap_index.push(idx);
         }
         Ok(out)
-    }
-
-    /// Writes the whole buffer (little-endian, a JSON header line first).
-    pub fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
-        let streams: Vec<serde_json::Value> = self
-            .streams
-            .iter()
-            .map(|(id, s)| {
-                serde_json::json!({
-                    "id": id, "current": s.current, "current_stamp": s.current_stamp,
-                    "pending": s.pending.iter().map(|&(a, b)| [a as u64, b]).collect::<Vec<_>>(),
-                })
-            })
-            .collect();
-        let header = serde_json::json!({
-            "format": "iqrl-replay-1", "obs_dim": self.obs_dim, "action_dim": self.action_dim,
-            "capacity": self.capacity, "window": self.window, "written": self.written,
-            "ready": self.ready, "transitions": self.transitions, "slots": self.flags.len(),
-            "streams": streams,
-        });
-        writeln!(w, "{header}")?;
-        for v in [&self.obs, &self.action, &self.reward] {
-            for x in v.iter() {
-                w.write_all(&x.to_le_bytes())?;
-            }
-        }
-        w.write_all(&self.flags)?;
-        for x in &self.next {
-            w.write_all(&x.to_le_bytes())?;
-        }
-        for x in &self.stamp {
-            w.write_all(&x.to_le_bytes())?;
-        }
-        Ok(())
-    }
-
-    /// Reads a buffer written by [`Self::write_to`].
-    pub fn read_from(r: &mut impl std::io::BufRead) -> std::io::Result<Self> {
-        let bad = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidData, m);
-        let mut line = String::new();
-        r.read_line(&mut line)?;
-        let h: serde_json::Value =
-            serde_json::from_str(&line).map_err(|e| bad(format!("replay header: {e}")))?;
-        if h["format"] != "iqrl-replay-1" {
-            return Err(bad("not an iqrl replay file".into()));
-        }
-        let u = |k: &str| h[k].as_u64().ok_or_else(|| bad(format!("replay header lacks `{k}`")));
-        let mut b = Self::new(
-            u("capacity")? as usize,
-            u("obs_dim")? as usize,
-            u("action_dim")? as usize,
-            u("window")? as usize,
-        );
-        let slots = u("slots")? as usize;
-        let mut f32s = |n: usize| -> std::io::Result<Vec<f32>> {
-            let mut buf = vec![0u8; n * 4];
-            r.read_exact(&mut buf)?;
-            Ok(buf.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
-        };
-        b.obs = f32s(slots * b.obs_dim)?;
-        b.action = f32s(slots * b.action_dim)?;
-        b.reward = f32s(slots)?;
-        b.flags = vec![0u8; slots];
-        r.read_exact(&mut b.flags)?;
-        let mut buf = vec![0u8; slots * 4];
-        r.read_exact(&mut buf)?;
-        b.next =
-            buf.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        let mut buf = vec![0u8; slots * 8];
-        r.read_exact(&mut buf)?;
-        b.stamp = buf.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap())).collect();
-        b.written = u("written")?;
-        b.ready = u("ready")? as usize;
-        b.transitions = u("transitions")? as usize;
-        for s in h["streams"].as_array().cloned().unwrap_or_default() {
-            let g =
-                |k: &str| s[k].as_u64().ok_or_else(|| bad(format!("replay stream lacks `{k}`")));
-            let pending = s["pending"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .filter_map(|p| Some((p[0].as_u64()? as usize, p[1].as_u64()?)))
-                        .collect()
-                })
-                .unwrap_or_default();
-            b.streams.insert(
-                g("id")?,
-                Stream {
-                    current: g("current")? as usize,
-                    current_stamp: g("current_stamp")?,
-                    pending,
-                },
-            );
-        }
-        Ok(b)
     }
 }

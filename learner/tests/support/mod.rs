@@ -1,0 +1,71 @@
+//! What the agent tests share: small networks, a synthetic replay, the lock on
+//! libtorch's global generator, and the CUDA skip.
+
+#![allow(dead_code)] // each test binary uses its own part
+
+use iqrl_common::config::Config;
+use iqrl_learner::agent::{replay_window, AgentDims};
+use iqrl_learner::replay::ReplayBuffer;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// libtorch's RNG is global and the tests of this file run on parallel threads: each
+/// test holds this lock so that agents built "with the same seed" really get the same
+/// weights and noise.
+pub static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+pub fn lock() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+pub fn small_cfg() -> Config {
+    let mut c = Config::default();
+    c.encoder.latent_dim = 32;
+    c.encoder.mlp_dims = vec![64];
+    c.encoder.dynamics_mlp_dims = vec![64, 64];
+    c.td3.mlp_dims = vec![64, 64];
+    c.td3.batch_size = 32;
+    c
+}
+
+pub fn dims() -> AgentDims {
+    AgentDims {
+        obs_dim: 7,
+        action_dim: 3,
+        action_low: vec![-1.0, -2.0, 0.0],
+        action_high: vec![1.0, 2.0, 1.0],
+    }
+}
+
+/// A replay with a few synthetic episodes of 50 steps (some ending early by termination).
+pub fn replay(cfg: &Config) -> ReplayBuffer {
+    let d = dims();
+    let mut r = ReplayBuffer::new(10_000, d.obs_dim, d.action_dim, replay_window(cfg));
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for ep in 0..6u64 {
+        let mut o: Vec<f32> = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        r.begin_episode(ep % 2, &o).unwrap();
+        let len = if ep == 3 { 20 } else { 50 };
+        for t in 0..len {
+            let a: Vec<f32> = (0..d.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            o = (0..d.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let end = t + 1 == len;
+            r.push(ep % 2, &a, rng.random_range(0.0..1.0), &o, end && ep == 3, end && ep != 3)
+                .unwrap();
+        }
+    }
+    r
+}
+
+/// The small config on CUDA, or `None` after printing why a CUDA test does nothing.
+pub fn cuda_cfg_or_skip() -> Option<Config> {
+    if !tch::Cuda::is_available() {
+        eprintln!(
+            "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
+        );
+        return None;
+    }
+    let mut cfg = small_cfg();
+    cfg.system.device = "cuda".into();
+    Some(cfg)
+}
