@@ -98,7 +98,7 @@ fn devices() -> Vec<Device> {
     if tch::Cuda::is_available() {
         d.push(Device::Cuda(0));
     } else {
-        eprintln!("CUDA part skipped: no CUDA device visible to libtorch");
+        support::say("CUDA part skipped: no CUDA device visible to libtorch");
     }
     d
 }

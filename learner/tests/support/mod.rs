@@ -57,12 +57,19 @@ pub fn replay(cfg: &Config) -> ReplayBuffer {
     r
 }
 
+/// Prints `message` where `cargo test` shows it for a passing test too: straight to the
+/// process's stderr (the test harness captures only `print!`/`eprint!` output).
+/// The harness names each test's thread after the test, which says who is speaking.
+pub fn say(message: &str) {
+    use std::io::Write;
+    let test = std::thread::current().name().unwrap_or("test").to_string();
+    let _ = writeln!(std::io::stderr().lock(), "{test}: {message}");
+}
+
 /// The small config on CUDA, or `None` after printing why a CUDA test does nothing.
 pub fn cuda_cfg_or_skip() -> Option<Config> {
     if !tch::Cuda::is_available() {
-        eprintln!(
-            "skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)"
-        );
+        say("skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)");
         return None;
     }
     let mut cfg = small_cfg();
