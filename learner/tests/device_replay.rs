@@ -63,6 +63,11 @@ impl Feeder {
     }
 }
 
+/// Window starts from the device as host slot numbers.
+fn slots_of(starts: &Tensor) -> Vec<usize> {
+    to_vec::<i64>(starts).into_iter().map(|s| s as usize).collect()
+}
+
 fn to_vec<T: tch::kind::Element>(t: &Tensor) -> Vec<T> {
     let t = t.to_device(Device::Cpu).contiguous().view([-1]);
     let mut v = vec![T::ZERO; t.numel()];
@@ -118,7 +123,7 @@ fn device_batches_equal_host_batches_at_the_same_starts() {
             d.sync(&mut r).unwrap();
             assert_eq!(d.sampleable(), r.sampleable(), "round {round}");
             let starts = d.draw_starts(64);
-            let at: Vec<usize> = to_vec::<i64>(&starts).into_iter().map(|s| s as usize).collect();
+            let at = slots_of(&starts);
             // The host refuses a start that cannot begin a window.
             let host = r.sample_at(&at, 3, GAMMA).unwrap();
             assert_same(&host, &d.sample_at(&starts, 3), &format!("{device:?} round {round}"));
@@ -232,7 +237,7 @@ fn device_sampled_update_equals_the_update_on_the_host_batch_at_the_same_starts(
             tch::manual_seed(70 + step as i64);
             starts_of.sync(&mut r_oracle).unwrap();
             let starts = starts_of.draw_starts(cfg.td3.batch_size);
-            let at: Vec<usize> = to_vec::<i64>(&starts).into_iter().map(|s| s as usize).collect();
+            let at = slots_of(&starts);
             let host = r_oracle.sample_at(&at, cfg.td3.n_step, cfg.td3.gamma).unwrap();
             let b = oracle.update_on(&host.to_device(device, 7, 3)).values();
             assert_close(&a, &b, 1e-5, &format!("{device:?} update {step}"));
@@ -273,7 +278,7 @@ fn graphed_device_sampling_equals_eager_when_a_gpu_is_present() {
 /// Samples of `d` at fresh starts equal the host's windows there.
 fn assert_exact(r: &ReplayBuffer, d: &DeviceReplay, at: &str) {
     let starts = d.draw_starts(128);
-    let slots: Vec<usize> = to_vec::<i64>(&starts).into_iter().map(|s| s as usize).collect();
+    let slots = slots_of(&starts);
     assert_same(&r.sample_at(&slots, 2, GAMMA).unwrap(), &d.sample_at(&starts, 2), at);
 }
 

@@ -412,16 +412,14 @@ impl Agent {
 
     /// Brings the device copy of `replay` up to date, building it first when there is
     /// none or the buffer's shape changed (a checkpoint's replay replaced it).
-    pub fn sync_device_replay(&mut self, replay: &mut ReplayBuffer) -> Result<&DeviceReplay> {
+    fn sync_device_replay(&mut self, replay: &mut ReplayBuffer) -> Result<()> {
         let gamma = self.cfg.td3.gamma;
         if !self.device_replay.as_ref().is_some_and(|d| d.fits(replay, gamma)) {
             // New device tensors: graphs that read the old ones must be captured anew.
             self.graphs.forget_captures();
             self.device_replay = Some(DeviceReplay::new(replay, gamma, self.device));
         }
-        let d = self.device_replay.as_mut().expect("built above");
-        d.sync(replay)?;
-        Ok(d)
+        self.device_replay.as_mut().expect("built above").sync(replay)
     }
 
     /// A batch sampled on the device from the last synced device replay.
@@ -435,15 +433,16 @@ impl Agent {
     /// One update on a freshly sampled batch (replay sampling included, on the host or
     /// the device), through CUDA graphs when [`Agent::uses_cuda_graphs`].
     pub fn update(&mut self, replay: &mut ReplayBuffer) -> Result<UpdateStats> {
-        if self.samples_on_device() {
+        let batch = if self.samples_on_device() {
             self.sync_device_replay(replay)?;
             if self.uses_cuda_graphs() {
+                // The graphs sample for themselves.
                 return self.update_graphed(graphed::BatchSource::DeviceReplay);
             }
-            let batch = self.sample_device_replay()?;
-            return Ok(self.update_on(&batch));
-        }
-        let batch = self.sample(replay)?;
+            self.sample_device_replay()?
+        } else {
+            self.sample(replay)?
+        };
         if self.uses_cuda_graphs() {
             return self.update_graphed_on(&batch);
         }

@@ -24,11 +24,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use tch::{Device, IndexOp, Kind, Tensor};
 
 use super::batch::upload;
-use super::{Batch, ReplayBuffer, TERMINATED, TRUNCATED};
+use super::{Batch, Changes, ReplayBuffer, TERMINATED, TRUNCATED};
 use crate::error::{LearnerError, Result};
 
 /// Slot end codes in [`DeviceReplay`]: the episode goes on, was truncated, terminated.
 const GOES_ON: i64 = 0;
+const ENDS_TRUNCATED: i64 = 1;
 const ENDS_TERMINATED: i64 = 2;
 
 /// Rows copied per host-to-device transfer in a full copy (bounds the staging memory).
@@ -50,7 +51,7 @@ pub struct DeviceReplay {
     action: Tensor,
     /// `[capacity]` `r_{t+1}` of the transition out of each slot.
     reward: Tensor,
-    /// `[capacity]` i64: [`GOES_ON`], 1 truncated, [`ENDS_TERMINATED`].
+    /// `[capacity]` i64: [`GOES_ON`], [`ENDS_TRUNCATED`], [`ENDS_TERMINATED`].
     end: Tensor,
     /// `[capacity]` i64: slot of the next observation.
     next: Tensor,
@@ -139,8 +140,8 @@ impl DeviceReplay {
             )));
         }
         let changes = replay.take_changes(self.id);
-        tch::no_grad(|| {
-            if changes.full {
+        tch::no_grad(|| match changes {
+            Changes::All => {
                 let held = replay.flags.len();
                 for first in (0..held).step_by(FULL_COPY_ROWS) {
                     let slots: Vec<u32> =
@@ -152,9 +153,10 @@ impl DeviceReplay {
                 for chunk in positions.chunks(FULL_COPY_ROWS) {
                     self.copy_positions(list, chunk);
                 }
-            } else {
-                self.copy_slots(replay, &changes.slots);
-                self.copy_positions(replay.ready_list(), &changes.positions);
+            }
+            Changes::Some { slots, positions } => {
+                self.copy_slots(replay, &slots);
+                self.copy_positions(replay.ready_list(), &positions);
             }
         });
         let ready = replay.ready_list().len();
@@ -186,7 +188,7 @@ impl DeviceReplay {
             end.push(if f & TERMINATED != 0 {
                 ENDS_TERMINATED
             } else if f & TRUNCATED != 0 {
-                1
+                ENDS_TRUNCATED
             } else {
                 GOES_ON
             });

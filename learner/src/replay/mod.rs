@@ -111,14 +111,15 @@ struct MirrorLog {
     ready_pos: Vec<u32>,
     /// Positions of `ready_list` that changed (with repeats).
     positions: Vec<u32>,
-    /// Everything is to be copied (tracking just began, or the log outgrew the ring).
+    /// Everything is to be copied (the log outgrew the ring).
     full: bool,
 }
 
 impl MirrorLog {
+    /// A log that starts now (its owner copies everything once: [`Changes::All`]).
     fn from_flags(flags: &[u8], owner: u64) -> Self {
         let ready_pos = vec![u32::MAX; flags.len()];
-        let mut log = Self { owner, full: true, ready_pos, ..Self::default() };
+        let mut log = Self { owner, ready_pos, ..Self::default() };
         for (slot, f) in flags.iter().enumerate() {
             if f & READY != 0 {
                 log.ready_pos[slot] = log.ready_list.len() as u32;
@@ -167,13 +168,16 @@ impl MirrorLog {
 
 /// What a device mirror has to copy, from [`ReplayBuffer::take_changes`].
 #[derive(Debug)]
-pub(crate) struct Changes {
-    /// Copy every held slot and the whole READY list.
-    pub full: bool,
-    /// Changed slots, sorted, without repeats (empty when `full`).
-    pub slots: Vec<u32>,
-    /// Changed positions of the READY list below its length, sorted (empty when `full`).
-    pub positions: Vec<u32>,
+pub(crate) enum Changes {
+    /// Every held slot and the whole READY list.
+    All,
+    /// Only these.
+    Some {
+        /// Changed slots, sorted, without repeats.
+        slots: Vec<u32>,
+        /// Changed positions of the READY list below its length, sorted.
+        positions: Vec<u32>,
+    },
 }
 
 impl ReplayBuffer {
@@ -218,14 +222,13 @@ impl ReplayBuffer {
             Some(log) if log.owner == owner => log,
             _ => {
                 self.mirror = Some(MirrorLog::from_flags(&self.flags, owner));
-                return Changes { full: true, slots: Vec::new(), positions: Vec::new() };
+                return Changes::All;
             }
         };
-        let full = std::mem::take(&mut log.full);
         let mut slots = std::mem::take(&mut log.slots);
         let mut positions = std::mem::take(&mut log.positions);
-        if full {
-            return Changes { full, slots: Vec::new(), positions: Vec::new() };
+        if std::mem::take(&mut log.full) {
+            return Changes::All;
         }
         slots.sort_unstable();
         slots.dedup();
@@ -233,7 +236,7 @@ impl ReplayBuffer {
         positions.retain(|&p| p < listed);
         positions.sort_unstable();
         positions.dedup();
-        Changes { full, slots, positions }
+        Changes::Some { slots, positions }
     }
 
     /// The READY slots in the order a device mirror lists them (after [`Self::take_changes`]).

@@ -5,10 +5,11 @@
 //! The replay is filled with synthetic episodes of the task's sizes (random
 //! observations, actions and rewards: the arithmetic of an update does not depend on
 //! the values), and one more transition arrives before each update, as at UTD 1 (so a
-//! device replay copies what changed each time, as in a run). After `--warmup` untimed updates, `--rounds` rounds each time
-//! `--updates` updates of ours and then, with `--peer`, as many of the peer (a child
-//! process kept alive across rounds, `--serve` mode), so that both see the same machine
-//! load; the ratio is reported of the best rounds and of the medians.
+//! device replay copies what changed each time, as in a run). After `--warmup` untimed
+//! updates, `--rounds` rounds each time `--updates` updates of ours and then, with
+//! `--peer`, as many of the peer (a child process kept alive across rounds, `--serve`
+//! mode), so that both see the same machine load; the ratio is reported of the best
+//! rounds and of the medians.
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
