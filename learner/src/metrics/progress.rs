@@ -36,6 +36,11 @@ struct State {
     /// Rates smoothed over displays (exponential moving average).
     env_rate: Option<f64>,
     update_rate: Option<f64>,
+    /// The counters when updates were first seen: the ETA divides what is left by the
+    /// average env-step rate since then. Random episodes before it run far faster, and
+    /// a synchronous run collects a whole episode between bursts of updates, so a
+    /// recent rate would swing between none and several times the real one.
+    learning_from: Option<Sample>,
     last_eval: Option<f64>,
     env_steps: u64,
     updates: u64,
@@ -123,6 +128,7 @@ impl State {
             prev: Sample { at: now, env_steps: 0, updates: 0 },
             env_rate: None,
             update_rate: None,
+            learning_from: None,
             last_eval: None,
             env_steps: 0,
             updates: 0,
@@ -135,6 +141,7 @@ impl State {
         self.env_steps = env_steps;
         self.updates = updates;
         self.prev = Sample { at: Instant::now(), env_steps, updates };
+        self.learning_from = None;
     }
 
     fn update(&mut self, env_steps: u64, updates: u64) {
@@ -175,7 +182,7 @@ impl State {
         };
         let eval = self.last_eval.map_or("-".into(), |r| format!("{r:.1}"));
         let rate = |r: Option<f64>| r.map_or("-".into(), |r| format!("{r:.0}"));
-        let eta = match self.env_rate {
+        let eta = match self.eta_rate() {
             Some(r) if r > 0.0 => {
                 let left = self.total_env_steps.saturating_sub(self.env_steps) as f64 / r;
                 fmt_duration(left)
@@ -189,6 +196,18 @@ impl State {
             rate(self.update_rate),
             rate(self.env_rate)
         )
+    }
+
+    /// Env steps/s for the ETA: the average since learning began once some env steps
+    /// have followed it, else the smoothed recent rate.
+    fn eta_rate(&self) -> Option<f64> {
+        match self.learning_from {
+            Some(from) if self.env_steps > from.env_steps => {
+                let dt = (self.prev.at - from.at).as_secs_f64();
+                (dt > 0.0).then(|| (self.env_steps - from.env_steps) as f64 / dt)
+            }
+            _ => self.env_rate,
+        }
     }
 
     fn refresh_rates(&mut self, now: Instant) {
@@ -208,6 +227,9 @@ impl State {
             self.update_rate = smooth(self.update_rate, upd);
         }
         self.prev = Sample { at: now, env_steps: self.env_steps, updates: self.updates };
+        if self.learning_from.is_none() && self.updates > 0 {
+            self.learning_from = Some(self.prev);
+        }
     }
 
     fn show(&mut self) {
@@ -273,6 +295,31 @@ mod tests {
         let upd = p.updates_per_s().unwrap();
         assert!(env > 0.0 && (env / upd - 2.0).abs() < 1e-6, "{env} {upd}");
         assert!(!line.ends_with("ETA -"), "{line}");
+    }
+
+    #[test]
+    fn eta_uses_the_average_rate_since_learning_began() {
+        let p = Progress::with_mode(100_000, ProgressMode::Quiet);
+        let t0 = Instant::now();
+        let mut s = p.lock();
+        // Random episodes: 10k env steps in 4 s, no updates.
+        s.prev.at = t0;
+        s.env_steps = 10_000;
+        s.refresh_rates(t0 + Duration::from_secs(4));
+        assert!(s.learning_from.is_none());
+        // Learning, shown every 30 s as in a log: an episode's 1000 env steps arrive
+        // between bursts of updates, so one interval has them and the next none.
+        s.updates = 300;
+        s.refresh_rates(t0 + Duration::from_secs(34));
+        s.env_steps = 11_000;
+        s.updates = 650;
+        s.refresh_rates(t0 + Duration::from_secs(64));
+        s.updates = 950;
+        s.refresh_rates(t0 + Duration::from_secs(94));
+        let line = s.line();
+        // 89k env steps left at 1000 per 60 s = 5340 s. The last interval's rate alone
+        // is 0 (no ETA); the one before would have said 44m30s.
+        assert!(line.ends_with("ETA 1h29m"), "{line}");
     }
 
     #[test]
