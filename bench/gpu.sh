@@ -11,8 +11,17 @@
 # Also runs the CUDA tests' binaries when they were carried (.device/agent_update,
 # .device/device_replay). Finishes in about 4 minutes on an H100 (estimated).
 # Usage: bash bench/gpu.sh [PATH_TO_IQRL]     (default .device/iqrl)
+# When $OUT names a folder (the device tool's), the whole output is also kept in
+# $OUT/gpu.log and each test binary's full output in $OUT/<test>.log, since only the
+# tail of stdout comes back.
 set -uo pipefail
-cd "$(dirname "${BASH_SOURCE[0]}")/.."
+cd "$(dirname "${BASH_SOURCE[0]}")/.." || exit 1
+if [[ -n ${OUT:-} && -d $OUT && -z ${IQRL_GPU_TEED:-} ]]; then
+  # Re-run through a pipe (not a process substitution) so that tee has written
+  # everything before this script exits.
+  IQRL_GPU_TEED=1 bash "${BASH_SOURCE[0]}" "$@" 2>&1 | tee "$OUT/gpu.log"
+  exit "${PIPESTATUS[0]}"
+fi
 bin="${1:-.device/iqrl}"
 torch_lib="$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')"
 export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
@@ -24,6 +33,7 @@ for test in agent_update device_replay; do
     echo "== CUDA tests (learner/tests/$test.rs)"
     out="$(timeout 60 ".device/$test" --test-threads 1 2>&1)"
     rc=$?
+    if [[ -n ${OUT:-} && -d $OUT ]]; then echo "$out" >"$OUT/$test.log"; fi
     echo "$out" | grep -E '^test |test result|panicked|skipped|error|failed' | tail -30
     echo "(exit status $rc)"
   fi
