@@ -48,7 +48,10 @@ impl Table {
         self.columns.iter().position(|c| c == name)
     }
 
-    /// `(x, y)` pairs of two numeric columns, rows with a non-finite value dropped.
+    /// `(x, y)` pairs of two numeric columns sorted by x, rows with a non-finite value
+    /// dropped. Of rows with the same x the one written last wins: `iqrl train` ends
+    /// with a final evaluation at the same env step as the periodic one before the last
+    /// episode's updates.
     pub fn xy(&self, x: &str, y: &str) -> Vec<(f64, f64)> {
         let (Some(ix), Some(iy)) = (self.col(x), self.col(y)) else {
             return Vec::new();
@@ -59,7 +62,11 @@ impl Table {
             .filter_map(|r| Some((r[ix].parse::<f64>().ok()?, r[iy].parse::<f64>().ok()?)))
             .filter(|(a, b)| a.is_finite() && b.is_finite())
             .collect();
+        // A stable sort keeps rows of one x in file order; keep the last of them.
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        pts.reverse();
+        pts.dedup_by(|later_in_file, kept| later_in_file.0 == kept.0);
+        pts.reverse();
         pts
     }
 }
@@ -319,6 +326,18 @@ pub fn read_references(path: &Path) -> anyhow::Result<Vec<Reference>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_later_row_at_the_same_step_wins() {
+        let table = Table {
+            columns: vec!["env_step".into(), "return_mean".into()],
+            rows: [["20", "5"], ["10", "1"], ["20", "7"], ["30", "x"]]
+                .iter()
+                .map(|r| r.iter().map(|v| v.to_string()).collect())
+                .collect(),
+        };
+        assert_eq!(table.xy("env_step", "return_mean"), vec![(10.0, 1.0), (20.0, 7.0)]);
+    }
 
     #[test]
     fn band_mean_and_interval() {

@@ -91,17 +91,24 @@ fn draw_panel<DB: DrawingBackend>(
         .iter()
         .map(|g| band(&g.runs.iter().map(|r| panel.curve(r)).collect::<Vec<_>>()))
         .collect();
-    let mut x_max = 0.0f64;
+    // The x range is the runs' own (a 100k-step run is not squeezed into the left tenth
+    // of a 1M axis by the peers' 1M figures); published points beyond it are not drawn.
+    let run_x_max = bands.iter().flat_map(|b| &b.points).map(|p| p.0).fold(0.0, f64::max);
+    let ref_x_max = refs.iter().flat_map(|r| &r.points).map(|p| p.0).fold(0.0, f64::max);
+    let x_max = if run_x_max > 0.0 { run_x_max } else { ref_x_max };
+    let refs: Vec<(&str, Vec<(f64, f64)>)> = refs
+        .iter()
+        .map(|r| (r.method.as_str(), within(&r.points, x_max)))
+        .filter(|(_, points)| !points.is_empty())
+        .collect();
     let mut y_max = 0.0f64;
     for b in &bands {
-        for &(x, m, h, _) in &b.points {
-            x_max = x_max.max(x);
+        for &(_, m, h, _) in &b.points {
             y_max = y_max.max(m + h);
         }
     }
-    for r in refs {
-        for &(x, y) in &r.points {
-            x_max = x_max.max(x);
+    for (_, points) in &refs {
+        for &(_, y) in points {
             y_max = y_max.max(y);
         }
     }
@@ -155,16 +162,14 @@ fn draw_panel<DB: DrawingBackend>(
                 PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
             });
     }
-    for (i, r) in refs.iter().enumerate() {
+    for (i, (method, points)) in refs.iter().enumerate() {
         any = true;
         let color = REF_COLORS[i % REF_COLORS.len()];
-        chart.draw_series(LineSeries::new(
-            r.points.iter().copied(),
-            color.mix(0.6).stroke_width(1),
-        ))?;
         chart
-            .draw_series(r.points.iter().map(|&p| TriangleMarker::new(p, 5, color.filled())))?
-            .label(format!("{} (published)", r.method))
+            .draw_series(LineSeries::new(points.iter().copied(), color.mix(0.6).stroke_width(1)))?;
+        chart
+            .draw_series(points.iter().map(|&p| TriangleMarker::new(p, 5, color.filled())))?
+            .label(format!("{method} (published)"))
             .legend(move |(x, y)| TriangleMarker::new((x + 9, y), 5, color.filled()));
     }
     if any {
@@ -186,6 +191,11 @@ fn draw_panel<DB: DrawingBackend>(
     Ok(())
 }
 
+/// The points at or below `x_max` (plus a hair, for float noise in the CSVs).
+fn within(points: &[(f64, f64)], x_max: f64) -> Vec<(f64, f64)> {
+    points.iter().copied().filter(|p| p.0 <= x_max * (1.0 + 1e-9)).collect()
+}
+
 /// `0`, `250k`, `1M`, `1.5M`.
 fn steps_label(x: f64) -> String {
     if x >= 1e6 {
@@ -200,4 +210,17 @@ fn steps_label(x: f64) -> String {
 fn trim(v: f64) -> String {
     let s = format!("{v:.1}");
     s.strip_suffix(".0").map(str::to_string).unwrap_or(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn published_points_beyond_the_runs_are_left_out() {
+        let peers = [(100_000.0, 962.0), (500_000.0, 979.0), (1_000_000.0, 980.0)];
+        assert_eq!(within(&peers, 100_000.0), vec![(100_000.0, 962.0)]);
+        assert_eq!(within(&peers, 99_999.0), vec![]);
+        assert_eq!(within(&peers, 2e6).len(), 3);
+    }
 }
