@@ -36,8 +36,11 @@ pub struct TrainConfig {
     pub env_steps: u64,
     /// Each agent action is repeated this many environment steps, rewards summed.
     pub action_repeat: u32,
-    /// Episodes of uniform-random actions before learning starts.
+    /// Episodes collected before learning starts, with `train.random_policy`.
     pub random_episodes: u32,
+    /// How the `random_episodes` act: uniform over the action bounds, or the untrained
+    /// actor with exploration noise of std `explore.std_start` (the authors' code).
+    pub random_policy: RandomPolicy,
     /// Evaluate every this many training episodes.
     pub eval_every_episodes: u32,
     /// Deterministic episodes per evaluation.
@@ -60,6 +63,9 @@ pub struct Td3Config {
     pub gamma: f64,
     /// Polyak rate of the target actor and critics.
     pub tau: f64,
+    /// When the target critics take their Polyak step: after every critic update (paper
+    /// Algorithm 1 and the authors' code) or only with the actor's (TD3's original delay).
+    pub critic_target_update: CriticTargetUpdate,
     /// Adam learning rate of actor and critics.
     pub lr: f64,
     /// Update the actor (and targets) once every this many critic updates.
@@ -70,8 +76,16 @@ pub struct Td3Config {
     pub noise_clip: f64,
     /// Hidden layer sizes of actor and critics.
     pub mlp_dims: Vec<i64>,
-    /// Number of critics in the ensemble; targets take the min over two of them.
+    /// Number of critics in the ensemble (paper: 2; the authors' newest code: 5).
     pub num_critics: usize,
+    /// Critics drawn at random (per update, separately for the target and the actor)
+    /// from a larger ensemble; every critic when the ensemble has no more than this.
+    pub critic_subset: usize,
+    /// How the actor's objective (Eq. 7) combines the drawn critics: `min` as Eq. (7)
+    /// is printed, or `mean` as the authors' code computes it.
+    pub actor_q: ActorQ,
+    /// Weight initialisation of the critics: `orthogonal` or `torch_default`.
+    pub critic_init: Init,
     /// n of the n-step TD target (1 or 3 in the paper).
     pub n_step: usize,
 }
@@ -84,6 +98,47 @@ pub enum LossSign {
     AsPrinted,
     /// Minimise -sum_h gamma^h cos(pred, target): maximise agreement.
     NegativeCosine,
+}
+
+/// How the warm-up episodes (`train.random_episodes`) choose actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RandomPolicy {
+    /// Uniform over the action bounds.
+    Uniform,
+    /// The untrained actor plus Gaussian noise of std `explore.std_start` x action scale,
+    /// clipped to the bounds (what the authors' code does).
+    InitialPolicy,
+}
+
+/// When the target critics move (`td3.critic_target_update`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticTargetUpdate {
+    /// After every critic step (paper Algorithm 1, the authors' code).
+    EveryUpdate,
+    /// Only on actor steps, with the target actor (TD3 as Fujimoto et al. wrote it).
+    WithActor,
+}
+
+/// How the actor's objective combines the critics (`td3.actor_q`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorQ {
+    /// The minimum, as Eq. (7) is printed.
+    Min,
+    /// The mean, as the authors' code computes it.
+    Mean,
+}
+
+/// Weight initialisation of a network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// Orthogonal weights (gain 1), zero biases.
+    Orthogonal,
+    /// PyTorch's `nn.Linear` default: uniform in +-1/sqrt(fan_in), biases too.
+    TorchDefault,
 }
 
 /// Where the representation targets of Eq. (5) come from.
@@ -126,11 +181,15 @@ pub struct EncoderConfig {
     pub grad_clip: f64,
     /// Sign convention of Eq. (5); see README "Loss sign" for why the default is what it is.
     pub loss_sign: LossSign,
+    /// Weight initialisation of the encoder: `orthogonal` (paper Section 3: full rank at
+    /// the start) or `torch_default`.
+    pub init: Init,
     /// Target of the consistency loss: momentum encoder or stop-gradient (ablation).
     pub target: TargetEncoder,
     /// Add a reward-prediction head to the representation loss (ablation, paper Fig. 7).
     pub reward_head: bool,
-    /// Add an SPR-style projection head before the loss (ablation, paper Fig. 9).
+    /// Add an SPR-style projection head before the loss (ablation, paper Fig. 9): an MLP
+    /// with `td3.mlp_dims` hidden layers to `latent / 16`, the target through its EMA copy.
     pub projection_head: bool,
 }
 
@@ -190,6 +249,7 @@ impl Default for TrainConfig {
             env_steps: 1_000_000,
             action_repeat: 2,
             random_episodes: 10,
+            random_policy: RandomPolicy::Uniform,
             eval_every_episodes: 10,
             eval_episodes: 10,
             utd: 1.0,
@@ -205,12 +265,16 @@ impl Default for Td3Config {
             buffer_size: 1_000_000,
             gamma: 0.99,
             tau: 0.005,
+            critic_target_update: CriticTargetUpdate::EveryUpdate,
             lr: 3e-4,
             actor_update_freq: 2,
             policy_noise: 0.2,
             noise_clip: 0.3,
             mlp_dims: vec![512, 512],
             num_critics: 2,
+            critic_subset: 2,
+            actor_q: ActorQ::Min,
+            critic_init: Init::Orthogonal,
             n_step: 1,
         }
     }
@@ -226,12 +290,13 @@ impl Default for EncoderConfig {
             fsq_levels: vec![8, 8],
             quantize: true,
             lr: 1e-4,
-            weight_decay: 0.0,
+            weight_decay: 0.01,
             tau: 0.005,
             gamma_rep: 0.9,
             horizon: 5,
             grad_clip: 20.0,
             loss_sign: LossSign::NegativeCosine,
+            init: Init::Orthogonal,
             target: TargetEncoder::Ema,
             reward_head: false,
             projection_head: false,
@@ -368,6 +433,17 @@ impl Config {
         self.encoder.fsq_levels.len() as i64
     }
 
+    /// Entries of the latent `z` with the encoder on: d x c with FSQ (each of the d
+    /// dimensions has c channels), d without (the no-FSQ ablation has no channels, as
+    /// in the authors' code).
+    pub fn latent_size(&self) -> i64 {
+        if self.encoder.quantize {
+            self.encoder.latent_dim * self.fsq_channels()
+        } else {
+            self.encoder.latent_dim
+        }
+    }
+
     /// Checks values that parse but cannot work; every message names its key.
     pub fn validate(&self) -> Result<()> {
         let bad = |key: &str, why: String| Err(CommonError::Config(format!("`{key}`: {why}")));
@@ -393,8 +469,11 @@ impl Config {
                 format!("must be at least td3.batch_size ({})", q.batch_size),
             );
         }
-        if !(0.0..1.0).contains(&q.gamma) {
-            return bad("td3.gamma", format!("must be in [0, 1), got {}", q.gamma));
+        // gamma = 1 is allowed: it is the bootstrap factor the authors' code uses for
+        // one-step targets (README "Discount"); episodes here end by time limits, so an
+        // undiscounted critic's values grow with training rather than converge.
+        if !(0.0..=1.0).contains(&q.gamma) {
+            return bad("td3.gamma", format!("must be in [0, 1], got {}", q.gamma));
         }
         for (key, v) in [("td3.tau", q.tau), ("encoder.tau", e.tau)] {
             if !(v > 0.0 && v <= 1.0) {
@@ -411,6 +490,18 @@ impl Config {
         }
         if q.num_critics < 2 {
             return bad("td3.num_critics", format!("must be at least 2, got {}", q.num_critics));
+        }
+        if q.critic_subset < 2 {
+            return bad(
+                "td3.critic_subset",
+                format!("must be at least 2 (the min of Eq. 6 needs two), got {}", q.critic_subset),
+            );
+        }
+        if !(0.0..1.0).contains(&e.weight_decay) {
+            return bad(
+                "encoder.weight_decay",
+                format!("must be in [0, 1), got {}", e.weight_decay),
+            );
         }
         if q.n_step == 0 {
             return bad("td3.n_step", "must be at least 1 (the paper uses 1 or 3)".into());

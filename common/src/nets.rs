@@ -5,24 +5,21 @@
 //! Every hidden layer is Linear -> LayerNorm -> Mish, the last layer a plain Linear.
 //! Parameter names are the struct fields' paths, e.g. `encoder.0.linear.weight`,
 //! `encoder.1.weight`, `actor.2.bias`, `critic.0.weight` (tch joins path parts with `.`).
-//! The encoder and the critics are initialised orthogonally (gain 1, zero bias), so the
-//! latent has full rank at the start (paper Section 3); the other networks use PyTorch's
+//! The encoder and the critics are initialised as `encoder.init` and `td3.critic_init`
+//! say: orthogonally (gain 1, zero bias, the default: the paper, Section 3, initialises
+//! the encoder so that the latent has full rank at the start) or with PyTorch's default
+//! (what the authors' code ends up with: its `orthogonal_init` is given a parameter
+//! iterator, not modules, and changes nothing). The other networks always use PyTorch's
 //! default `nn.Linear` initialisation (uniform in +-1/sqrt(fan_in)).
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-use crate::config::Config;
+use crate::config::{Config, Init};
 use crate::fsq::Fsq;
 
-/// How the weights of a layer are initialised.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum LayerInit {
-    /// Orthogonal weights (gain 1), zero bias.
-    Orthogonal,
-    /// PyTorch's `nn.Linear` default: weights and bias uniform in +-1/sqrt(fan_in).
-    TorchDefault,
-}
+/// How the weights of a layer are initialised (the config's [`Init`]).
+pub type LayerInit = Init;
 
 fn linear(p: &nn::Path, inp: i64, out: i64, init: LayerInit) -> nn::Linear {
     let bound = 1.0 / (inp as f64).sqrt();
@@ -119,13 +116,13 @@ impl Encoder {
         if !e.enabled {
             return Self { mlp: None, fsq: None, latent: obs_dim };
         }
-        let latent = e.latent_dim * cfg.fsq_channels();
-        let mlp = Mlp::new(p, obs_dim, &e.mlp_dims, latent, LayerInit::Orthogonal);
+        let latent = cfg.latent_size();
+        let mlp = Mlp::new(p, obs_dim, &e.mlp_dims, latent, e.init);
         let fsq = e.quantize.then(|| Fsq::new(&e.fsq_levels, p.device()));
         Self { mlp: Some(mlp), fsq, latent }
     }
 
-    /// Size of the latent `z` (d * c; obs_dim when the encoder is off).
+    /// Size of the latent `z` (d x c with FSQ, d without; obs_dim when the encoder is off).
     pub fn latent_size(&self) -> i64 {
         self.latent
     }
@@ -235,15 +232,27 @@ pub struct EnsembleLinear {
 }
 
 impl EnsembleLinear {
-    /// `e` orthogonally initialised layers (each member's `[out, in]` matrix is
-    /// orthogonal, as with `E` separate `nn.Linear`s), zero bias.
-    pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64) -> Self {
-        let w: Vec<Tensor> = (0..e)
-            .map(|_| nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[out, inp], p.device()).tr())
-            .collect();
-        let weight = p.var_copy("weight", &Tensor::stack(&w, 0));
-        let bias = p.zeros("bias", &[e, 1, out]);
-        Self { weight, bias }
+    /// `e` layers initialised as `init` says, each member as its own `nn.Linear` would
+    /// be: orthogonal `[out, in]` matrices with zero bias, or PyTorch's default.
+    pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64, init: Init) -> Self {
+        let dev = p.device();
+        match init {
+            Init::Orthogonal => {
+                let w: Vec<Tensor> = (0..e)
+                    .map(|_| nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[out, inp], dev).tr())
+                    .collect();
+                let weight = p.var_copy("weight", &Tensor::stack(&w, 0));
+                let bias = p.zeros("bias", &[e, 1, out]);
+                Self { weight, bias }
+            }
+            Init::TorchDefault => {
+                let bound = 1.0 / (inp as f64).sqrt();
+                let u = nn::Init::Uniform { lo: -bound, up: bound };
+                let weight = p.var("weight", &[e, inp, out], u);
+                let bias = p.var("bias", &[e, 1, out], u);
+                Self { weight, bias }
+            }
+        }
     }
 
     /// `[E, B, in] -> [E, B, out]` in one `baddbmm`.
@@ -284,10 +293,10 @@ pub struct EnsembleNormedLinear {
 
 impl EnsembleNormedLinear {
     /// A block of `e` members under `p`.
-    pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64) -> Self {
+    pub fn new(p: &nn::Path, e: i64, inp: i64, out: i64, init: Init) -> Self {
         let n = p / "norm";
         Self {
-            linear: EnsembleLinear::new(&(p / "linear"), e, inp, out),
+            linear: EnsembleLinear::new(&(p / "linear"), e, inp, out, init),
             norm_weight: n.ones("weight", &[e, 1, out]),
             norm_bias: n.zeros("bias", &[e, 1, out]),
         }
@@ -331,10 +340,11 @@ impl CriticEnsemble {
         let mut last = latent + action_dim;
         let mut hidden = Vec::new();
         for (i, &d) in cfg.td3.mlp_dims.iter().enumerate() {
-            hidden.push(EnsembleNormedLinear::new(&(p / i), e, last, d));
+            hidden.push(EnsembleNormedLinear::new(&(p / i), e, last, d, cfg.td3.critic_init));
             last = d;
         }
-        let out = EnsembleLinear::new(&(p / cfg.td3.mlp_dims.len()), e, last, 1);
+        let out =
+            EnsembleLinear::new(&(p / cfg.td3.mlp_dims.len()), e, last, 1, cfg.td3.critic_init);
         Self { hidden, out, members: e }
     }
 

@@ -213,6 +213,9 @@ pub fn apply_preset(cfg: &mut Config, task_name: &str) -> Result<()> {
     if task.domain == "acrobot" {
         cfg.encoder.tau = 0.0005;
     }
+    if task.domain == "fish" {
+        cfg.encoder.projection_head = true;
+    }
     Ok(())
 }
 

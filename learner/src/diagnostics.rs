@@ -1,8 +1,17 @@
-//! Representation diagnostics written at every evaluation (paper Fig. 3 and 6):
-//! the matrix rank of a batch of latents at absolute singular-value tolerances 1e-1,
-//! 1e-2 and 1e-3 (as a count and as % of full rank = min(N, latent size)), the condition
-//! number `s_max / s_min`, and the active codebook: for each latent dimension, the number
-//! of distinct FSQ codes the batch uses over |C| (mean, min and max over dimensions, %).
+//! Representation diagnostics written at every evaluation (paper Fig. 3 and 6), on a
+//! batch of as many latents as the latent has entries (1024 at d = 512 with levels
+//! [8, 8]; 2048 for humanoid and dog), as the authors' code samples them:
+//!
+//! - **rank** at t = 1e-1, 1e-2, 1e-3, defined as the authors' code computes it,
+//!   `torch.linalg.matrix_rank(Z, atol=t, rtol=t)`: the singular values above
+//!   `max(t, t * s_max)`. The relative part makes it scale-free, so a latent whose
+//!   spectrum decays is not counted at full rank merely because its values are large.
+//!   As a count (`rank_1e-2`) and as % of full rank = min(N, latent size) (`rank_pct_1e-2`).
+//! - **absolute rank** at the same t, singular values above t alone
+//!   (`rank_abs_1e-2`, `rank_abs_pct_1e-2`), kept for comparison with earlier runs.
+//! - the condition number `s_max / s_min`, and the active codebook: for each latent
+//!   dimension, the number of distinct FSQ codes the batch uses over |C| (mean, min and
+//!   max over dimensions, %).
 
 use tch::{Device, Kind, Tensor};
 
@@ -14,8 +23,10 @@ pub const RANK_TOLERANCES: [(f64, &str); 3] = [(1e-1, "1e-1"), (1e-2, "1e-2"), (
 /// Diagnostics of one batch of latents.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LatentDiagnostics {
-    /// Rank at each of [`RANK_TOLERANCES`].
+    /// Rank at each of [`RANK_TOLERANCES`]: singular values above `max(t, t * s_max)`.
     pub rank: [i64; 3],
+    /// Singular values above `t` alone, at each of [`RANK_TOLERANCES`].
+    pub rank_abs: [i64; 3],
     /// The largest possible rank, min(N, latent size).
     pub full_rank: i64,
     /// `s_max / s_min` over the min(N, latent size) singular values.
@@ -30,6 +41,22 @@ impl LatentDiagnostics {
         100.0 * self.rank[i] as f64 / self.full_rank as f64
     }
 
+    /// Absolute-tolerance rank at index `i` as % of full rank.
+    pub fn rank_abs_pct(&self, i: usize) -> f64 {
+        100.0 * self.rank_abs[i] as f64 / self.full_rank as f64
+    }
+
+    /// What a row holds before the replay can give a batch: zero ranks, NaN elsewhere.
+    pub fn empty() -> Self {
+        Self {
+            rank: [0; 3],
+            rank_abs: [0; 3],
+            full_rank: 0,
+            condition_number: f64::NAN,
+            active_codebook_pct: None,
+        }
+    }
+
     /// Named columns for eval.csv (the same columns with or without FSQ: NaN marks
     /// what does not apply).
     pub fn columns(&self) -> Vec<(String, f64)> {
@@ -37,6 +64,10 @@ impl LatentDiagnostics {
         for (i, (_, name)) in RANK_TOLERANCES.iter().enumerate() {
             v.push((format!("rank_{name}"), self.rank[i] as f64));
             v.push((format!("rank_pct_{name}"), self.rank_pct(i)));
+        }
+        for (i, (_, name)) in RANK_TOLERANCES.iter().enumerate() {
+            v.push((format!("rank_abs_{name}"), self.rank_abs[i] as f64));
+            v.push((format!("rank_abs_pct_{name}"), self.rank_abs_pct(i)));
         }
         v.push(("rank_full".into(), self.full_rank as f64));
         v.push(("condition_number".into(), self.condition_number));
@@ -55,9 +86,10 @@ pub fn latent_diagnostics(z: &Tensor, fsq: Option<&Fsq>) -> LatentDiagnostics {
     // Singular values only (torch.svd with compute_uv = false).
     let (_, s, _) = z.to_kind(Kind::Double).svd(true, false);
     let n = s.size()[0];
-    let rank =
-        RANK_TOLERANCES.map(|(tol, _)| i64::try_from(s.gt(tol).sum(Kind::Int64)).unwrap_or(0));
     let smax = f64::try_from(s.max()).unwrap_or(f64::NAN);
+    let above = |threshold: f64| i64::try_from(s.gt(threshold).sum(Kind::Int64)).unwrap_or(0);
+    let rank = RANK_TOLERANCES.map(|(t, _)| above(t.max(t * smax)));
+    let rank_abs = RANK_TOLERANCES.map(|(t, _)| above(t));
     let smin = f64::try_from(s.min()).unwrap_or(f64::NAN);
     let active = fsq.map(|f| {
         let size = f.codebook_size() as f64;
@@ -78,6 +110,7 @@ pub fn latent_diagnostics(z: &Tensor, fsq: Option<&Fsq>) -> LatentDiagnostics {
     });
     LatentDiagnostics {
         rank,
+        rank_abs,
         full_rank: n,
         condition_number: smax / smin,
         active_codebook_pct: active,
@@ -95,8 +128,22 @@ mod tests {
         let d = latent_diagnostics(&a.matmul(&b), None);
         assert_eq!(d.full_rank, 8);
         assert_eq!(d.rank, [2, 2, 2]);
+        assert_eq!(d.rank_abs, [2, 2, 2]);
         assert!(d.condition_number > 1e3);
         assert!(d.active_codebook_pct.is_none());
+    }
+
+    /// Singular values 100, 5, 0.5, 0.05: above t alone at t = 1e-1 are three; above
+    /// max(t, t * 100) = 10 only one. At t = 1e-2 (threshold 1) two, at 1e-3 (0.1) three.
+    #[test]
+    fn rank_is_relative_to_the_largest_singular_value_as_the_authors_compute_it() {
+        let s = [100.0f64, 5.0, 0.5, 0.05];
+        let q = Tensor::linalg_qr(&Tensor::randn([6, 4], (Kind::Double, Device::Cpu)), "reduced").0;
+        let z = q.matmul(&Tensor::from_slice(&s).diag(0)); // [6, 4], singular values s
+        let d = latent_diagnostics(&z.to_kind(Kind::Float), None);
+        assert_eq!(d.rank, [1, 2, 3]);
+        assert_eq!(d.rank_abs, [3, 4, 4]);
+        assert_eq!(d.full_rank, 4);
     }
 
     #[test]

@@ -3,8 +3,10 @@
 //!
 //! Per training episode (K = `system.envs_per_actor` environments in lockstep; the
 //! paper's setting is K = 1):
-//! 1. collect one episode from each environment into the replay, with uniform random
-//!    actions for the first `train.random_episodes` episodes and afterwards the actor
+//! 1. collect one episode from each environment into the replay, with
+//!    `train.random_policy` for the first `train.random_episodes` episodes (uniform random
+//!    actions, or the untrained actor with noise std `explore.std_start`) and afterwards
+//!    the actor
 //!    with Gaussian noise of std `schedule x action scale` ([`crate::schedule`]);
 //! 2. every `train.eval_every_episodes` episodes: evaluate `train.eval_episodes`
 //!    deterministic episodes (run in lockstep) and the latent diagnostics on a replay
@@ -26,7 +28,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Tensor};
 
-use iqrl_common::config::Config;
+use iqrl_common::config::{Config, RandomPolicy};
 use iqrl_common::rundir::RunDir;
 
 use crate::agent::{replay_window, Agent, AgentDims, UpdateStats};
@@ -64,8 +66,12 @@ pub fn parse_device(s: &str) -> Result<Device> {
     Ok(Device::Cuda(device))
 }
 
-/// Observations used for the latent diagnostics at each evaluation.
-pub const DIAGNOSTIC_BATCH: usize = 1024;
+/// Observations used for the latent diagnostics at each evaluation: as many as the
+/// latent has entries, as the authors' code samples them (a square matrix, so full rank
+/// is the latent size).
+pub fn diagnostic_batch(agent: &Agent) -> usize {
+    agent.encoder().latent_size() as usize
+}
 
 /// Actor id of the evaluation environments in [`iqrl_actor::env::env_seed`] (training
 /// environments are actor 0).
@@ -250,14 +256,17 @@ mod sync {
             }
             let mut steps = 0usize;
             loop {
-                let actions: Vec<f32> = match std {
-                    None => (0..k * ad)
+                let actions: Vec<f32> = match (std, self.cfg.train.random_policy) {
+                    (Some(s), _) => self.agent.act(&obs, s),
+                    (None, RandomPolicy::InitialPolicy) => {
+                        self.agent.act(&obs, self.cfg.explore.std_start)
+                    }
+                    (None, RandomPolicy::Uniform) => (0..k * ad)
                         .map(|j| {
                             let (lo, hi) = (spec.action_low[j % ad], spec.action_high[j % ad]);
                             self.rng.random_range(lo..=hi)
                         })
                         .collect(),
-                    Some(s) => self.agent.act(&obs, s),
                 };
                 let sb = self.env.step(&actions)?;
                 for i in 0..k {
@@ -307,7 +316,8 @@ mod sync {
             }
             let mean = returns.iter().sum::<f64>() / k as f64;
             let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / k as f64).sqrt();
-            let diagnostics = diagnose(&self.agent, &self.replay, DIAGNOSTIC_BATCH, &mut self.rng)?;
+            let n = diagnostic_batch(&self.agent);
+            let diagnostics = diagnose(&self.agent, &self.replay, n, &mut self.rng)?;
             let row = EvalRow {
                 env_step: self.env_step,
                 episode: self.episode,
@@ -324,12 +334,7 @@ mod sync {
                 ("episodes".into(), k as f64),
                 ("updates".into(), self.agent.updates() as f64),
             ];
-            let diag = row.diagnostics.clone().unwrap_or(LatentDiagnostics {
-                rank: [0; 3],
-                full_rank: 0,
-                condition_number: f64::NAN,
-                active_codebook_pct: None,
-            });
+            let diag = row.diagnostics.clone().unwrap_or_else(LatentDiagnostics::empty);
             cols.extend(diag.columns());
             let stats: Vec<(&str, f64)> = match &self.last_stats {
                 Some(s) => s.values(),

@@ -1,11 +1,10 @@
-//! The update step: optimised path equals the straightforward reference (losses to
-//! 1e-5), EMA moves the momentum encoder by exactly tau, the actor updates every second
+//! The update step: the fast implementation equals the plain one (losses to 1e-5), EMA moves the momentum encoder by exactly tau, the actor updates every second
 //! step, the consistency loss ignores what follows an episode's end, the latent has
 //! full rank at initialisation with FSQ, and the agent's weights round-trip a checkpoint.
 
 mod support;
 
-use iqrl_common::config::{Config, LossSign};
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, Init, LossSign};
 use iqrl_learner::agent::{polyak, Agent};
 use iqrl_learner::diagnostics::latent_diagnostics;
 use iqrl_learner::replay::{Batch, ReplayBuffer};
@@ -22,7 +21,7 @@ fn same_updates(cfg: &Config) {
     same_updates_on(cfg, Device::Cpu, 1e-5);
 }
 
-/// Four updates of the optimised and the reference path from the same weights and
+/// Four updates of the fast and the plain implementation from the same weights and
 /// batches on `device` give the same losses and statistics to `tol` (relative).
 fn same_updates_on(cfg: &Config, device: Device, tol: f64) {
     let r = replay(cfg);
@@ -35,28 +34,28 @@ fn same_updates_on(cfg: &Config, device: Device, tol: f64) {
         tch::manual_seed(100 + step);
         let a = values(&fast.update_on(&batch));
         tch::manual_seed(100 + step);
-        let b = values(&slow.update_reference_on(&batch));
+        let b = values(&slow.update_plain_on(&batch));
         for ((name, x), (_, y)) in a.iter().zip(&b) {
             if x.is_nan() && y.is_nan() {
                 continue;
             }
             assert!(x.is_finite() == y.is_finite(), "update {step}: {name} {x} vs {y}");
             let tol = tol * (1.0 + x.abs().max(y.abs()));
-            assert!((x - y).abs() <= tol, "update {step}: {name} optimised {x} vs reference {y}");
+            assert!((x - y).abs() <= tol, "update {step}: {name} fast {x} vs plain {y}");
         }
     }
 }
 
 #[test]
-fn optimised_update_equals_reference_paper_config() {
+fn fast_update_equals_plain_update_paper_config() {
     let _guard = lock();
     same_updates(&small_cfg());
 }
 
 /// The CUDA path (issue 8): on a GPU the optimised update runs on the device and agrees
-/// with the reference there; without one the test says why it did nothing.
+/// with the plain update there; without one the test says why it did nothing.
 #[test]
-fn cuda_update_equals_reference_when_a_gpu_is_present() {
+fn cuda_update_equals_plain_update_when_a_gpu_is_present() {
     let Some(cfg) = cuda_cfg_or_skip() else { return };
     let _guard = lock();
     // cuBLAS may reorder sums between the two paths: a looser tolerance than on CPU.
@@ -105,7 +104,7 @@ fn cuda_graph_updates_equal_eager_updates_when_a_gpu_is_present() {
 }
 
 #[test]
-fn optimised_update_equals_reference_ablations() {
+fn fast_update_equals_plain_update_ablations() {
     let _guard = lock();
     let mut c = small_cfg();
     c.td3.n_step = 3;
@@ -113,6 +112,13 @@ fn optimised_update_equals_reference_ablations() {
     c.encoder.loss_sign = LossSign::AsPrinted;
     c.encoder.reward_head = true;
     c.encoder.projection_head = true;
+    c.td3.actor_q = ActorQ::Mean;
+    same_updates(&c);
+    let mut c = small_cfg();
+    c.td3.critic_target_update = CriticTargetUpdate::WithActor;
+    c.encoder.init = Init::TorchDefault;
+    c.td3.critic_init = Init::TorchDefault;
+    c.td3.gamma = 1.0;
     same_updates(&c);
     let mut c = small_cfg();
     c.encoder.quantize = false;
@@ -170,31 +176,39 @@ fn momentum_encoder_moves_by_tau_each_update() {
     }
 }
 
+/// The actor and its target move every second update; the target critics every update
+/// (Algorithm 1, the default) or with the actor (`critic_target_update = "with_actor"`).
 #[test]
-fn actor_and_td3_targets_update_every_second_step() {
+fn actor_every_second_step_and_critic_targets_as_configured() {
     let _guard = lock();
-    let cfg = small_cfg();
-    assert_eq!(cfg.td3.actor_update_freq, 2);
-    let mut r = replay(&cfg);
-    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
-    for step in 1..=4u64 {
-        let actor = snapshot(store(&a, "actor"));
-        let critic_target = snapshot(store(&a, "critic_target"));
-        let critic = snapshot(store(&a, "critic"));
-        let s = a.update(&mut r).unwrap();
-        let changed = |before: &[(String, Tensor)], role: &str| {
-            let now = store(&a, role).variables();
-            before.iter().any(|(n, t)| !t.equal(&now[n]))
-        };
-        let even = step % 2 == 0;
-        assert_eq!(s.actor_loss.is_some(), even, "update {step}");
-        assert_eq!(changed(&actor, "actor"), even, "actor at update {step}");
-        assert_eq!(
-            changed(&critic_target, "critic_target"),
-            even,
-            "critic target at update {step}"
-        );
-        assert!(changed(&critic, "critic"), "the critic updates every step ({step})");
+    for rule in [CriticTargetUpdate::EveryUpdate, CriticTargetUpdate::WithActor] {
+        let mut cfg = small_cfg();
+        cfg.td3.critic_target_update = rule;
+        assert_eq!(cfg.td3.actor_update_freq, 2);
+        let mut r = replay(&cfg);
+        let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+        for step in 1..=4u64 {
+            let actor = snapshot(store(&a, "actor"));
+            let actor_target = snapshot(store(&a, "actor_target"));
+            let critic_target = snapshot(store(&a, "critic_target"));
+            let critic = snapshot(store(&a, "critic"));
+            let s = a.update(&mut r).unwrap();
+            let changed = |before: &[(String, Tensor)], role: &str| {
+                let now = store(&a, role).variables();
+                before.iter().any(|(n, t)| !t.equal(&now[n]))
+            };
+            let even = step % 2 == 0;
+            assert_eq!(s.actor_loss.is_some(), even, "update {step}");
+            assert_eq!(changed(&actor, "actor"), even, "actor at update {step}");
+            assert_eq!(changed(&actor_target, "actor_target"), even, "actor target at {step}");
+            let critic_target_moves = even || rule == CriticTargetUpdate::EveryUpdate;
+            assert_eq!(
+                changed(&critic_target, "critic_target"),
+                critic_target_moves,
+                "critic target at update {step} under {rule:?}"
+            );
+            assert!(changed(&critic, "critic"), "the critic updates every step ({step})");
+        }
     }
 }
 
@@ -219,18 +233,18 @@ fn consistency_loss_ignores_observations_after_the_end() {
         bootstrap_index: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
     };
     let base = mk(obs.copy(), action.copy());
-    let (l0, _) = a.representation_loss(&base, false).unwrap();
+    let (l0, _) = a.representation_loss(&base).unwrap();
     // Garbage after the end (observations 3.., actions 2..) changes nothing ...
     let obs2 = obs.copy();
     let _ = obs2.narrow(1, 3, l - 2).fill_(123.0);
     let act2 = action.copy();
     let _ = act2.narrow(1, 2, l - 2).fill_(0.7);
-    let (l1, _) = a.representation_loss(&mk(obs2, act2), false).unwrap();
+    let (l1, _) = a.representation_loss(&mk(obs2, act2)).unwrap();
     assert!(f64::try_from((&l0 - &l1).abs()).unwrap() < 1e-6);
     // ... but inside the horizon it does (the test can fail).
     let obs3 = obs.copy();
     let _ = obs3.narrow(1, 2, 1).fill_(5.0);
-    let (l2, _) = a.representation_loss(&mk(obs3, action.copy()), false).unwrap();
+    let (l2, _) = a.representation_loss(&mk(obs3, action.copy())).unwrap();
     assert!(f64::try_from((&l0 - &l2).abs()).unwrap() > 1e-4);
     // With the negative-cosine sign the loss is minus the weighted mean cosine:
     // two valid steps, weights 1 and 0.9, each cosine in [-1, 1].
@@ -247,7 +261,8 @@ fn fsq_latent_has_full_rank_at_initialisation() {
     let obs = Tensor::randn([1024, 7], (Kind::Float, Device::Cpu));
     let d = latent_diagnostics(&a.encode(&obs), a.encoder().fsq.as_ref());
     assert_eq!(d.full_rank, 256);
-    assert_eq!(d.rank[0], 256, "rank at tol 1e-1: {:?}", d);
+    assert_eq!(d.rank[2], 256, "rank at t = 1e-3 (relative): {:?}", d);
+    assert_eq!(d.rank_abs[0], 256, "rank above 1e-1 (absolute): {:?}", d);
     let (mean, lo, hi) = d.active_codebook_pct.unwrap();
     assert!(lo > 0.0 && hi <= 100.0 && mean >= lo && mean <= hi);
 }

@@ -21,8 +21,9 @@
 //! default), so they keep the buffers the warm-up made.
 //! Capture records kernels without running them, so the host counters it advanced
 //! (updates, optimiser steps) are put back, and the captured updates happen on replay.
-//! Needs libtorch with CUDA ([`crate::torch_ext::has_cuda`]) and two critics (the
-//! random critic pair of larger ensembles is drawn with `randperm`, which syncs).
+//! Needs libtorch with CUDA ([`crate::torch_ext::has_cuda`]) and no more critics than
+//! `td3.critic_subset` (the random draw from larger ensembles uses `randperm`, which
+//! syncs).
 
 use tch::Device;
 
@@ -75,11 +76,12 @@ fn graph_error(what: &str, e: tch::TchError) -> LearnerError {
 }
 
 impl Agent {
-    /// Whether [`Agent::update`] uses CUDA graphs: asked for, on CUDA, two critics.
+    /// Whether [`Agent::update`] uses CUDA graphs: asked for, on CUDA, and no critics
+    /// drawn at random (every critic takes part).
     pub fn uses_cuda_graphs(&self) -> bool {
         self.cfg.system.cuda_graphs
             && matches!(self.device, Device::Cuda(_))
-            && self.critic.members() == 2
+            && !self.draws_critics()
     }
 
     /// One update on `batch` through the captured graphs; see [`Agent::update_graphed`].
@@ -155,10 +157,10 @@ impl Agent {
             // tch panics when an op fails, and an op that cannot be captured (one that
             // synchronises) fails here: end the capture and report it as an error.
             let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match &fixed {
-                Some(batch) => Ok(agent.update_impl(batch, false, actor_step)),
-                None => agent
-                    .sample_device_replay()
-                    .map(|batch| agent.update_impl(&batch, false, actor_step)),
+                Some(batch) => Ok(agent.fast_update(batch, actor_step)),
+                None => {
+                    agent.sample_device_replay().map(|batch| agent.fast_update(&batch, actor_step))
+                }
             }));
             let ended = graph.capture_end();
             let stats = run.map_err(|p| {
