@@ -1,19 +1,20 @@
 #!/usr/bin/env bash
 # The GPU benchmark, for a machine with a GPU, PyTorch 2.11 under `python3` and no Rust:
-# runs a prebuilt learner-only `iqrl` (scripts/build-gpu-binary, built on an x86-64 dev
-# machine without the embedded Python) against that PyTorch's libtorch. For walker-walk
+# runs the learner-only `iqrl` (built without the embedded Python by
+# scripts/build-learner-binary; scripts/build-gpu-binary puts it into .device/ on an
+# x86-64 build machine) against that PyTorch's libtorch. For walker-walk
 # and dog-run sizes at the paper configuration it prints updates/s of our update (eager;
 # as CUDA graphs; as CUDA graphs that also capture sampling from a device copy of the
 # replay), each side by side (alternating rounds, one process each) with the plain
 # PyTorch update of bench/torch_update.py, their ratio, GPU memory (peak allocated by
 # the caching allocator, the same measure on both sides), and the learner time that 1M
 # walker-walk env steps at UTD 1 would take (500k updates at action repeat 2).
-# Also runs the CUDA tests' binaries when they were carried (.device/agent_update,
-# .device/device_replay). Finishes in about 4 minutes on an H100 (estimated).
+# Also runs the CUDA tests' binaries when they are present (.device/agent_update,
+# .device/device_replay), the ignored CUDA tests included. Expected to take about 4
+# minutes on an H100 (not yet measured).
 # Usage: bash bench/gpu.sh [PATH_TO_IQRL]     (default .device/iqrl)
-# When $OUT names a folder (the device tool's), the whole output is also kept in
-# $OUT/gpu.log and each test binary's full output in $OUT/<test>.log, since only the
-# tail of stdout comes back.
+# When $OUT names a folder, the whole output is also kept in $OUT/gpu.log and each test
+# binary's full output in $OUT/<test>.log.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.." || exit 1
 if [[ -n ${OUT:-} && -d $OUT && -z ${IQRL_GPU_TEED:-} ]]; then
@@ -31,7 +32,7 @@ date -u +"date %Y-%m-%dT%H:%M:%SZ"
 for test in agent_update device_replay; do
   if [[ -x .device/$test ]]; then
     echo "== CUDA tests (learner/tests/$test.rs)"
-    out="$(timeout 60 ".device/$test" --test-threads 1 2>&1)"
+    out="$(timeout 60 ".device/$test" --include-ignored --test-threads 1 2>&1)"
     rc=$?
     if [[ -n ${OUT:-} && -d $OUT ]]; then echo "$out" >"$OUT/$test.log"; fi
     echo "$out" | grep -E '^test |test result|panicked|skipped|error|failed' | tail -30

@@ -3,12 +3,17 @@
 //! cartpole-balance within a small env-step budget, the same kind of outcome the
 //! synchronous learning test asserts: deterministic eval returns clearly above the
 //! untrained policy's, measured by the same run. Small networks (the bare `iqrl local`
-//! settings) keep it to about 7 minutes on 2 cores; `iqrl local` stops its children.
+//! settings); `iqrl local` stops its children.
+//!
+//! A regression test of one seed (the default, 1): processes and the rate limiter
+//! interleave differently from run to run, so it is not even one fixed trajectory; a
+//! failure says this seed's run no longer learns in the budget, not that the method
+//! stopped learning on average.
 
 use std::process::Command;
 
 #[test]
-fn local_with_one_actor_learns_cartpole_balance() {
+fn seed_1_local_run_with_one_actor_learns_cartpole_balance() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     // A bare `iqrl local` (cartpole-balance with its quick settings, src/cmd/local.rs),

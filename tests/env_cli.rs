@@ -1,5 +1,8 @@
 //! `iqrl tasks` and `iqrl bench env` as a user runs them, and the set-up errors of the
 //! embedded Python (each needs its own process: one interpreter per process).
+//!
+//! `iqrl tasks` reads the static table of dm_control's specs (no Python); the oracle
+//! here is dm_control itself, run by the venv's Python.
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -56,10 +59,13 @@ print(json.dumps({"%s-%s" % dt: [sum(int(np.prod(v.shape)) for v in e.observatio
     );
 }
 
+/// `iqrl bench env` for one step: the cheapest command that starts dm_control.
+const ONE_ENV_STEP: &[&str] = &["bench", "env", "--steps", "1", "--rounds", "1"];
+
 #[test]
 fn a_missing_python_environment_names_the_setup_command() {
     let dir = tempfile::tempdir().unwrap();
-    let out = iqrl(&["tasks"], &[("IQRL_PYTHON_ENV", dir.path().to_str().unwrap())]);
+    let out = iqrl(ONE_ENV_STEP, &[("IQRL_PYTHON_ENV", dir.path().to_str().unwrap())]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("scripts/setup") && err.contains(dir.path().to_str().unwrap()), "{err}");
@@ -72,7 +78,7 @@ fn a_missing_python_environment_names_the_setup_command() {
         .status()
         .unwrap();
     assert!(made.success());
-    let out = iqrl(&["tasks"], &[("IQRL_PYTHON_ENV", venv.to_str().unwrap())]);
+    let out = iqrl(ONE_ENV_STEP, &[("IQRL_PYTHON_ENV", venv.to_str().unwrap())]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("scripts/setup") && err.contains("dm_control"), "{err}");

@@ -1,12 +1,15 @@
 //! The synchronous trainer end to end: the real `iqrl train` binary as a child process,
 //! real dm_control, real files.
 //!
-//! - Learning: cartpole-balance with reduced network sizes (latent 32 x 2, MLPs [128, 128],
-//!   batch 128), 2 random episodes, n-step 3 and the exploration decay over 10 episodes
-//!   reaches a mean deterministic eval return (5 episodes) above [`LEARN_THRESHOLD`] at
-//!   some evaluation after learning starts, within 16 000 env steps. Measured: 649 at
-//!   12 000 steps (seed 3; the untrained policy scores ~160-310); 4 min 42 s wall
-//!   (1 min 46 s CPU) on the shared 2-core VM under load 5-8.
+//! - Learning, a regression test of one trajectory: seed 3 of cartpole-balance with
+//!   reduced network sizes (latent 32 x 2, MLPs [128, 128], batch 128), 2 random
+//!   episodes, n-step 3 and the exploration decay over 10 episodes reaches a mean
+//!   deterministic eval return (5 episodes) above [`LEARN_THRESHOLD`] at some evaluation
+//!   after learning starts, within 16 000 env steps. One fixed seed (the trainer is
+//!   deterministic on CPU), so a failure says this trajectory changed, not that the
+//!   method stopped learning on average. Measured: 649 at 12 000 steps (the untrained
+//!   policy scores ~160-310); 4 min 42 s wall (1 min 46 s CPU) on the shared 2-core VM
+//!   under load 5-8.
 //! - The same seed gives the same eval.csv on CPU; the latent has full rank at the
 //!   start of training with FSQ (the row written before the first update).
 //! - The no-quantisation ablation runs and reports its rank (and no codebook).
@@ -89,7 +92,7 @@ fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
 }
 
 #[test]
-fn sync_trainer_learns_cartpole_balance() {
+fn seed_3_trajectory_of_the_sync_trainer_learns_cartpole_balance() {
     let (_t, dir) = tmp("learn");
     let rows = train(&dir, 16_000, SMALL, &[]);
     let last = rows.last().unwrap();

@@ -11,7 +11,8 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use iqrl_common::rundir::RunDir;
-use iqrl_learner::agent::{Agent, AgentDims};
+use iqrl_common::TaskSpec;
+use iqrl_learner::agent::Agent;
 use observe_support::{copy_dir, read_tensorboard, run_python, tiny_run};
 use tch::{Device, Kind, Tensor};
 
@@ -114,14 +115,8 @@ fn exported_policy_in_pytorch_gives_the_rust_actions() {
     // The Rust policy: the agent restored from the checkpoint by the learner's code.
     let run = RunDir::open(run_dir).unwrap();
     let cfg = run.read_config().unwrap();
-    let spec = iqrl_actor::env::probe(&cfg.train.task, cfg.train.action_repeat).unwrap();
-    let dims = AgentDims {
-        obs_dim: spec.obs_dim,
-        action_dim: spec.action_dim,
-        action_low: spec.action_low.clone(),
-        action_high: spec.action_high.clone(),
-    };
-    let mut agent = Agent::new(&cfg, &dims, Device::Cpu).unwrap();
+    let spec = TaskSpec::of(&cfg.train.task, cfg.train.action_repeat).unwrap();
+    let mut agent = Agent::new(&cfg, &spec, Device::Cpu).unwrap();
     let ckpt = iqrl_learner::checkpoint::latest(&run.checkpoints_dir()).unwrap().unwrap();
     iqrl_learner::checkpoint::load(&ckpt, &mut agent).unwrap();
     tch::manual_seed(3);

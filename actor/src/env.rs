@@ -1,5 +1,6 @@
-//! dm_control environments through embedded CPython: task specs, seeding, and the
-//! batch of K environments one actor steps in lockstep ([`VecEnv`]).
+//! dm_control environments through embedded CPython: live task specs, seeding, and
+//! the batch of K environments one actor steps in lockstep ([`VecEnv`], an
+//! [`iqrl_common::env::BatchEnv`]).
 //!
 //! - Tasks are named `domain-task` and resolved by [`iqrl_common::tasks::find`]
 //!   (aliases such as `cup-catch` = `ball_in_cup-catch`).
@@ -14,11 +15,14 @@
 //!   the episode ends first) and sums the rewards. dm_control's 1000 env steps are 500
 //!   agent steps at repeat 2; env steps = agent steps x action repeat. A time-limit end
 //!   is `truncated`; an end with discount 0 (a true terminal state) is `terminated`.
-//! - **Seeds**: [`env_seed`] mixes (run seed, actor id, env index) with splitmix64 and
-//!   passes the result to `suite.load(..., task_kwargs={'random': seed})`.
+//! - **Seeds**: env `i` of actor `a` gets [`iqrl_common::env::env_seed`]`(run seed, a,
+//!   i)`, passed to `suite.load(..., task_kwargs={'random': seed})`.
 //! - **Python** is held only while stepping: one call per batch step does the K x
 //!   repeat `env.step`s and the flattening and hands back one contiguous `float32`
 //!   buffer (see `env/dmc_helper.py`); the policy runs outside it.
+//! - **Specs** read here ([`describe`], [`VecEnv::spec`]) come from live dm_control;
+//!   `iqrl_common::TaskSpec::of` has the same from a static table, and
+//!   `tests/env_dm_control.rs` checks that the two agree.
 
 #[cfg(feature = "python")]
 mod python;
@@ -30,65 +34,14 @@ pub use python::venv_dir;
 #[cfg(feature = "python")]
 pub use vec_env::VecEnv;
 
+pub use iqrl_common::env::StepBatch;
+use iqrl_common::TaskSpec;
 #[cfg(feature = "python")]
 use pyo3::prelude::*;
-use serde::Serialize;
 
 #[cfg(feature = "python")]
 use crate::error::ActorError;
 use crate::error::Result;
-
-/// What a policy needs to know about a task, read from dm_control's own specs.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct EnvSpec {
-    /// The task's user-facing name (`cup-catch`, `walker-walk`).
-    pub task: String,
-    /// Length of the flattened observation.
-    pub obs_dim: usize,
-    /// Length of the action vector.
-    pub action_dim: usize,
-    /// Lower action bounds, one per action dimension.
-    pub action_low: Vec<f32>,
-    /// Upper action bounds, one per action dimension.
-    pub action_high: Vec<f32>,
-    /// Agent steps per episode: ceil(env step limit / action repeat), 500 for the
-    /// usual 1000 env steps at repeat 2; `usize::MAX` for the two `lqr` tasks, which
-    /// have no time limit and end only on termination.
-    pub episode_agent_steps: usize,
-    /// Env steps per agent step.
-    pub action_repeat: u32,
-}
-
-/// A task's spec plus its observation layout (for `iqrl tasks` and documentation).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct TaskInfo {
-    /// Sizes and bounds.
-    pub spec: EnvSpec,
-    /// Observation keys in flattening order, with their shapes.
-    pub obs_keys: Vec<(String, Vec<usize>)>,
-    /// dm_control's episode length in env steps (`None`: no time limit).
-    pub episode_env_steps: Option<u64>,
-}
-
-/// One batch step of K environments.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepBatch {
-    /// Next observations, `K * obs_dim`, row-major (env `i` is row `i`).
-    pub obs: Vec<f32>,
-    /// Reward summed over the repeated env steps, one per env.
-    pub reward: Vec<f32>,
-    /// The episode reached a terminal state (discount 0).
-    pub terminated: Vec<bool>,
-    /// The episode hit its time limit.
-    pub truncated: Vec<bool>,
-}
-
-impl StepBatch {
-    /// Whether env `i`'s episode ended (either way).
-    pub fn done(&self, i: usize) -> bool {
-        self.terminated[i] || self.truncated[i]
-    }
-}
 
 /// A rendered RGB frame, `height x width x 3` bytes, row-major from the top.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -101,31 +54,14 @@ pub struct Frame {
     pub rgb: Vec<u8>,
 }
 
-/// The seed of environment `env_index` of actor `actor_id` in the run seeded
-/// `run_seed`: splitmix64 applied through the three in turn, so neighbouring ids give
-/// unrelated streams. The top 32 bits are kept: numpy's `RandomState` (what
-/// dm_control seeds from) takes seeds below 2^32.
-pub fn env_seed(run_seed: u64, actor_id: u64, env_index: u64) -> u64 {
-    let h = splitmix64(splitmix64(splitmix64(run_seed) ^ actor_id) ^ env_index);
-    h >> 32
+/// The spec of `task` at `action_repeat`, read from live dm_control.
+pub fn probe(task: &str, action_repeat: u32) -> Result<TaskSpec> {
+    Ok(describe(&[task], action_repeat)?.remove(0))
 }
 
-/// One step of the splitmix64 generator (Steele, Lea, Flood 2014) as a hash.
-fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// The spec of `task` at `action_repeat`, read from dm_control.
-pub fn probe(task: &str, action_repeat: u32) -> Result<EnvSpec> {
-    Ok(describe(&[task], action_repeat)?.remove(0).spec)
-}
-
-/// Specs and observation layouts of several tasks, loaded in one interpreter call.
+/// Specs of several tasks read from live dm_control, loaded in one interpreter call.
 #[cfg(feature = "python")]
-pub fn describe(tasks: &[&str], action_repeat: u32) -> Result<Vec<TaskInfo>> {
+pub fn describe(tasks: &[&str], action_repeat: u32) -> Result<Vec<TaskSpec>> {
     check_repeat(action_repeat)?;
     let resolved: Vec<iqrl_common::tasks::Task> =
         tasks.iter().map(|t| iqrl_common::tasks::find(t)).collect::<Result<_, _>>()?;
@@ -136,7 +72,7 @@ pub fn describe(tasks: &[&str], action_repeat: u32) -> Result<Vec<TaskInfo>> {
                 .getattr("spec")
                 .and_then(|f| f.call1((t.domain.as_str(), t.task.as_str())))
                 .map_err(|e| python::py_err(py, &t.name, e))?;
-            out.push(task_info(py, &t.name, &d, action_repeat)?);
+            out.push(task_spec(py, &t.name, &d, action_repeat)?);
         }
         Ok(out)
     })
@@ -144,7 +80,7 @@ pub fn describe(tasks: &[&str], action_repeat: u32) -> Result<Vec<TaskInfo>> {
 
 /// Without the `python` feature there is no dm_control.
 #[cfg(not(feature = "python"))]
-pub fn describe(_tasks: &[&str], _action_repeat: u32) -> Result<Vec<TaskInfo>> {
+pub fn describe(_tasks: &[&str], _action_repeat: u32) -> Result<Vec<TaskSpec>> {
     Err(crate::error::ActorError::NoPython)
 }
 
@@ -158,14 +94,14 @@ fn check_repeat(action_repeat: u32) -> Result<()> {
     Ok(())
 }
 
-/// Reads the dict of `dmc_helper.spec` into a [`TaskInfo`].
+/// Reads the dict of `dmc_helper.spec` into a [`TaskSpec`].
 #[cfg(feature = "python")]
-fn task_info(
+fn task_spec(
     py: Python<'_>,
     task: &str,
     d: &Bound<'_, PyAny>,
     action_repeat: u32,
-) -> Result<TaskInfo> {
+) -> Result<TaskSpec> {
     let get = |k: &str| d.get_item(k).map_err(|e| python::py_err(py, task, e));
     let err = |e: PyErr| python::py_err(py, task, e);
     let keys: Vec<String> = get("obs_keys")?.extract().map_err(err)?;
@@ -187,49 +123,23 @@ fn task_info(
             ),
         });
     }
-    let episode_env_steps = step_limit.is_finite().then(|| step_limit.round() as u64);
-    let episode_agent_steps =
-        episode_env_steps.map_or(usize::MAX, |n| n.div_ceil(u64::from(action_repeat)) as usize);
-    Ok(TaskInfo {
-        spec: EnvSpec {
-            task: task.into(),
-            obs_dim,
-            action_dim,
-            action_low: low.iter().map(|&x| x as f32).collect(),
-            action_high: high.iter().map(|&x| x as f32).collect(),
-            episode_agent_steps,
-            action_repeat,
-        },
-        obs_keys: keys.into_iter().zip(shapes).collect(),
-        episode_env_steps,
-    })
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    Ok(TaskSpec::from_layout(
+        task,
+        keys.into_iter().zip(shapes).collect(),
+        (f32s(&low), f32s(&high)),
+        step_limit.is_finite().then(|| step_limit.round() as u64),
+        action_repeat,
+    )?)
 }
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-
-    #[test]
-    fn env_seeds_are_distinct_across_runs_actors_and_envs() {
-        let mut seen = std::collections::HashSet::new();
-        for run in 0..4 {
-            for actor in 0..16 {
-                for env in 0..16 {
-                    let s = env_seed(run, actor, env);
-                    assert!(s < 1 << 32, "{s} does not fit numpy's RandomState");
-                    assert!(seen.insert(s), "seed collision at ({run}, {actor}, {env})");
-                }
-            }
-        }
-        assert_eq!(env_seed(1, 2, 3), env_seed(1, 2, 3));
-        assert_ne!(env_seed(1, 2, 3), env_seed(1, 3, 2));
-    }
-
     /// Actor workers and the trainer hold a `VecEnv` on whichever thread runs them.
     #[cfg(feature = "python")]
     #[test]
     fn vec_env_is_send_and_sync() {
         fn both<T: Send + Sync>() {}
-        both::<VecEnv>();
+        both::<super::VecEnv>();
     }
 }

@@ -29,6 +29,9 @@ pub enum ActorError {
     /// dm_control was asked for in a build without the `python` feature.
     #[error("this binary was built without the `python` feature, so it has no dm_control")]
     NoPython,
+    /// An environment or policy error met in the shared evaluation loop.
+    #[error(transparent)]
+    Env(iqrl_common::env::EnvError),
     /// The learner cannot be reached or refused this actor; the message says which.
     #[error("learner link: {0}")]
     Net(String),

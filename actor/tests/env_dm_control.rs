@@ -1,5 +1,6 @@
-//! The dm_control environments against dm_control itself: specs, bit-exact parity with
-//! a plain Python loop, action repeat and episode ends, bad input, rendering.
+//! The dm_control environments against dm_control itself: the static task table of
+//! `iqrl_common` and the specs the actor reads, bit-exact parity with a plain Python
+//! loop, action repeat and episode ends, bad input, rendering.
 //!
 //! The oracle is dm_control stepped directly by `.venv/bin/python` in a child process
 //! (not through the actor's helper module). All tests of this binary share one
@@ -9,9 +10,12 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use iqrl_actor::env::{describe, env_seed, probe, VecEnv};
+use iqrl_actor::env::{describe, probe, VecEnv};
 use iqrl_actor::ActorError;
-use iqrl_common::tasks::{self, DM_CONTROL_TASKS, PAPER_TASKS};
+use iqrl_common::env::env_seed;
+use iqrl_common::task_table::TASKS;
+use iqrl_common::tasks::{self, PAPER_TASKS};
+use iqrl_common::TaskSpec;
 
 fn venv_python() -> PathBuf {
     iqrl_actor::env::venv_dir().join("bin/python")
@@ -31,43 +35,62 @@ fn python(code: &str, args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
-#[test]
-fn paper_task_dims_equal_dm_control_specs() {
-    let code = r#"
-import sys, json
+/// Every task's specs as plain dm_control states them: observation keys and shapes,
+/// action bounds (as float32), time limit in env steps (null: none).
+const ALL_SPECS: &str = r#"
+import json
 import numpy as np
 from dm_control import suite
 out = {}
-for name in sys.argv[1:]:
-    d, t = name.split(":")
+for d, t in suite.ALL_TASKS:
     env = suite.load(d, t)
-    obs = sum(int(np.prod(v.shape)) for v in env.observation_spec().values())
     a = env.action_spec()
-    out[name] = [obs, int(a.shape[0]), [float(x) for x in a.minimum], [float(x) for x in a.maximum]]
+    f32 = lambda v: [float(np.float32(x)) for x in np.broadcast_to(v, a.shape)]
+    limit = env._step_limit
+    out["%s:%s" % (d, t)] = {
+        "obs": [[k, list(v.shape)] for k, v in env.observation_spec().items()],
+        "low": f32(a.minimum), "high": f32(a.maximum),
+        "env_steps": None if np.isinf(limit) else int(round(limit)),
+    }
 print(json.dumps(out))
 "#;
-    let resolved: Vec<_> = PAPER_TASKS.iter().map(|n| tasks::find(n).unwrap()).collect();
-    let args: Vec<String> = resolved.iter().map(|t| format!("{}:{}", t.domain, t.task)).collect();
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let oracle: serde_json::Value = serde_json::from_str(&python(code, &args)).unwrap();
+
+/// The spec dm_control gives for `name` (a key of [`ALL_SPECS`]' output) at repeat 2.
+fn oracle_spec(task: &str, o: &serde_json::Value) -> TaskSpec {
+    let floats = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+    };
+    let obs = o["obs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|kv| {
+            let shape = kv[1].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize);
+            (kv[0].as_str().unwrap().to_string(), shape.collect())
+        })
+        .collect();
+    let bounds = (floats(&o["low"]), floats(&o["high"]));
+    TaskSpec::from_layout(task, obs, bounds, o["env_steps"].as_u64(), 2).unwrap()
+}
+
+#[test]
+fn task_table_equals_dm_control_specs() {
+    let oracle: serde_json::Value = serde_json::from_str(&python(ALL_SPECS, &[])).unwrap();
+    assert_eq!(oracle.as_object().unwrap().len(), TASKS.len());
+    let mut wrong = Vec::new();
+    for t in tasks::all() {
+        let live = oracle_spec(&t.name, &oracle[format!("{}:{}", t.domain, t.task)]);
+        if TaskSpec::of(&t.name, 2).unwrap() != live {
+            wrong.push(format!("{}-{}: dm_control gives {live:?}", t.domain, t.task));
+        }
+    }
+    assert!(wrong.is_empty(), "common/src/task_table.rs is out of date:\n{}", wrong.join("\n"));
+    // The specs the actor reads through its helper module agree too.
     let ours = describe(PAPER_TASKS, 2).unwrap();
     assert_eq!(ours.len(), 20);
-    for (t, info) in resolved.iter().zip(&ours) {
-        let o = &oracle[format!("{}:{}", t.domain, t.task)];
-        let s = &info.spec;
-        assert_eq!(s.task, t.name);
-        assert_eq!(s.obs_dim as u64, o[0].as_u64().unwrap(), "{} obs dim", t.name);
-        assert_eq!(s.action_dim as u64, o[1].as_u64().unwrap(), "{} action dim", t.name);
-        let low: Vec<f32> =
-            o[2].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
-        let high: Vec<f32> =
-            o[3].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
-        assert_eq!((&s.action_low, &s.action_high), (&low, &high), "{} bounds", t.name);
-        assert_eq!(s.episode_agent_steps, 500, "{}", t.name);
-        assert_eq!(
-            info.obs_keys.iter().map(|(_, sh)| sh.iter().product::<usize>()).sum::<usize>(),
-            s.obs_dim
-        );
+    for (name, live) in PAPER_TASKS.iter().zip(&ours) {
+        assert_eq!(live, &TaskSpec::of(name, 2).unwrap(), "{name}");
+        assert_eq!(live.episode_agent_steps(), Some(500), "{name}");
     }
 }
 
@@ -77,7 +100,7 @@ fn dm_control_task_table_equals_suite_all_tasks() {
         "import json\nfrom dm_control import suite\nprint(json.dumps(list(suite.ALL_TASKS)))";
     let all: Vec<(String, String)> = serde_json::from_str(&python(code, &[])).unwrap();
     let ours: Vec<(String, String)> =
-        DM_CONTROL_TASKS.iter().map(|(d, t)| (d.to_string(), t.to_string())).collect();
+        TASKS.iter().map(|e| (e.domain.to_string(), e.task.to_string())).collect();
     assert_eq!(ours, all);
 }
 
@@ -183,7 +206,10 @@ fn action_repeat_sums_rewards_and_episode_ends_on_time() {
     let mut one = VecEnv::with_seeds("cartpole-swingup", &seed, 1).unwrap();
     let mut two = VecEnv::with_seeds("cartpole-swingup", &seed, 2).unwrap();
     let mut three = VecEnv::with_seeds("cartpole-swingup", &seed, 3).unwrap();
-    assert_eq!((two.spec().episode_agent_steps, three.spec().episode_agent_steps), (500, 334));
+    assert_eq!(
+        (two.spec().episode_agent_steps(), three.spec().episode_agent_steps()),
+        (Some(500), Some(334))
+    );
     assert_eq!(one.reset().unwrap(), two.reset().unwrap());
     three.reset().unwrap();
     let act = [0.3f32];

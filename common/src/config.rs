@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{CommonError, Result};
 
-/// Every setting of a run. Sections: `train`, `td3`, `encoder`, `explore`, `system`.
+/// Every setting of a run. Sections: `train`, `td3`, `encoder`, `explore`, `system`,
+/// `distributed`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -22,6 +23,8 @@ pub struct Config {
     pub explore: ExploreConfig,
     /// Devices, threads, output locations, logging cadence.
     pub system: SystemConfig,
+    /// The learner service and its actors (`iqrl learner`, `iqrl actor`, `iqrl local`).
+    pub distributed: DistributedConfig,
 }
 
 /// `[train]`: the run itself (paper Table 2, "Training").
@@ -170,6 +173,25 @@ pub struct SystemConfig {
     pub replay_sampling: ReplaySampling,
 }
 
+/// `[distributed]`: how the learner service and its actors exchange data. The learner
+/// records these in the run's `config.toml` and sends them to its actors; `--resume`
+/// restores them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistributedConfig {
+    /// The learner publishes new weights to the actors every this many updates.
+    pub publish_every_updates: u64,
+    /// Agent steps the actors may run ahead of `train.utd` before their acks wait.
+    pub tolerance_steps: u64,
+    /// Agent steps per environment in one transition chunk an actor sends.
+    pub chunk_steps: usize,
+    /// Chunks an actor may have unacknowledged before it pauses.
+    pub window: usize,
+    /// Seconds the learner waits, once the budget is spent, for an evaluation of the
+    /// final weights before it stops (0: stop at once).
+    pub wait_final_eval: u64,
+}
+
 /// Where replay batches are sampled (`system.replay_sampling`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -242,6 +264,18 @@ impl Default for EncoderConfig {
 impl Default for ExploreConfig {
     fn default() -> Self {
         Self { std_start: 1.0, std_end: 0.1, decay_episodes: 50 }
+    }
+}
+
+impl Default for DistributedConfig {
+    fn default() -> Self {
+        Self {
+            publish_every_updates: 100,
+            tolerance_steps: 250,
+            chunk_steps: 50,
+            window: 4,
+            wait_final_eval: 0,
+        }
     }
 }
 
@@ -453,6 +487,16 @@ impl Config {
         if self.system.envs_per_actor == 0 {
             return bad("system.envs_per_actor", "must be at least 1".into());
         }
+        let n = &self.distributed;
+        for (key, v) in [
+            ("distributed.publish_every_updates", n.publish_every_updates),
+            ("distributed.chunk_steps", n.chunk_steps as u64),
+            ("distributed.window", n.window as u64),
+        ] {
+            if v == 0 {
+                return bad(key, "must be at least 1".into());
+            }
+        }
         let d = self.system.device.as_str();
         if !(d == "auto"
             || d == "cpu"
@@ -608,6 +652,19 @@ mod tests {
     fn unknown_task_is_refused() {
         let e = Config::resolve(Some("walker-wlak"), None, &[]).unwrap_err().to_string();
         assert!(e.contains("walker-walk"), "{e}");
+    }
+
+    #[test]
+    fn distributed_section_defaults_and_checks() {
+        let c = Config::resolve(None, None, &[set("distributed.tolerance_steps=100")]).unwrap();
+        assert_eq!(
+            (c.distributed.tolerance_steps, c.distributed.publish_every_updates),
+            (100, 100)
+        );
+        let back = Config::from_toml_str(&c.to_toml_string()).unwrap();
+        assert_eq!(back.distributed, c.distributed);
+        let e = Config::resolve(None, None, &[set("distributed.window=0")]).unwrap_err();
+        assert!(e.to_string().contains("distributed.window"), "{e}");
     }
 
     #[test]

@@ -1,5 +1,6 @@
-//! Finite Scalar Quantization (Mentzer et al. 2023) as REFERENCE.md section 1 states it
-//! and as `vector_quantize_pytorch.FSQ` computes it (the tests use that as the oracle).
+//! Finite Scalar Quantization (Mentzer et al. 2023, "Finite Scalar Quantization: VQ-VAE
+//! Made Simple", arXiv:2309.15505) as the PyPI package `vector-quantize-pytorch` computes
+//! it (`vector_quantize_pytorch.FSQ`, which the tests use as the oracle).
 //!
 //! A latent of `d` dimensions with `c` channels each is a tensor `[..., d * c]`; channel
 //! `i` has `L_i` levels. Per channel, with eps = 1e-3:

@@ -2,7 +2,11 @@
 //!
 //! - [`config`]: the one TOML run configuration, presets applied, `--set` overrides.
 //! - [`tasks`]: task names, tiers and per-task presets.
-//! - [`fsq`]: Finite Scalar Quantization (REFERENCE.md section 1).
+//! - [`task_spec`]: [`TaskSpec`], a task's sizes, bounds, episode length, action repeat
+//!   and observation keys; [`task_table`]: dm_control's specs of every task.
+//! - [`env`]: the [`env::BatchEnv`] trait (K environments in lockstep), the run's
+//!   environment seeds and the evaluation routine everyone shares.
+//! - [`fsq`]: Finite Scalar Quantization (Mentzer et al. 2023).
 //! - [`nets`]: the networks (MLP blocks, encoder, dynamics, actor, critics) with stable
 //!   parameter names.
 //! - [`weights`]: the safetensors codec that moves weights between processes by name.
@@ -11,13 +15,17 @@
 //! - [`error`]: the crate's error type, [`CommonError`].
 
 pub mod config;
+pub mod env;
 pub mod error;
 pub mod fsq;
 pub mod nets;
 pub mod proto;
 pub mod rundir;
+pub mod task_spec;
+pub mod task_table;
 pub mod tasks;
 pub mod weights;
 
 pub use config::Config;
 pub use error::{CommonError, Result};
+pub use task_spec::TaskSpec;

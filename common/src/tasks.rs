@@ -1,14 +1,18 @@
-//! Task names, difficulty tiers and per-task presets (REFERENCE.md section 3).
+//! Task names, difficulty tiers and per-task presets: the paper's Table 2 and the
+//! authors' per-task settings (their code, aidanscannell/iqrl `cfgs/` and `utils/`:
+//! the exploration decay by tier, latent 1024 for humanoid and dog, 3-step returns for
+//! acrobot, fish, reacher and dog, encoder tau 0.0005 for acrobot).
 //!
 //! A task is named `domain-task` with hyphens, as the paper writes it
 //! (`finger-turn-easy`, `cup-catch`); dm_control's own spelling
-//! (`finger-turn_easy`, `ball_in_cup-catch`) is accepted too. Observation and action
-//! sizes are not typed in here: the actor reads them from dm_control's specs.
+//! (`finger-turn_easy`, `ball_in_cup-catch`) is accepted too. The tasks are those of
+//! dm_control's suite ([`crate::task_table`], which also holds their sizes).
 
 use serde::Serialize;
 
 use crate::config::Config;
 use crate::error::{CommonError, Result};
+use crate::task_table::{TaskEntry, TASKS};
 
 /// Difficulty tier; sets how many training episodes the exploration noise decays over.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -56,61 +60,6 @@ pub struct Task {
     /// One of the 20 tasks of the paper's Table 3.
     pub in_paper: bool,
 }
-
-/// dm_control 1.0.52 `suite.ALL_TASKS` (the actor's tests check this list against it).
-pub const DM_CONTROL_TASKS: &[(&str, &str)] = &[
-    ("acrobot", "swingup"),
-    ("acrobot", "swingup_sparse"),
-    ("ball_in_cup", "catch"),
-    ("cartpole", "balance"),
-    ("cartpole", "balance_sparse"),
-    ("cartpole", "swingup"),
-    ("cartpole", "swingup_sparse"),
-    ("cartpole", "two_poles"),
-    ("cartpole", "three_poles"),
-    ("cheetah", "run"),
-    ("dog", "stand"),
-    ("dog", "walk"),
-    ("dog", "trot"),
-    ("dog", "run"),
-    ("dog", "fetch"),
-    ("finger", "spin"),
-    ("finger", "turn_easy"),
-    ("finger", "turn_hard"),
-    ("fish", "upright"),
-    ("fish", "swim"),
-    ("hopper", "stand"),
-    ("hopper", "hop"),
-    ("humanoid", "stand"),
-    ("humanoid", "walk"),
-    ("humanoid", "run"),
-    ("humanoid", "run_pure_state"),
-    ("humanoid_CMU", "stand"),
-    ("humanoid_CMU", "walk"),
-    ("humanoid_CMU", "run"),
-    ("lqr", "lqr_2_1"),
-    ("lqr", "lqr_6_2"),
-    ("manipulator", "bring_ball"),
-    ("manipulator", "bring_peg"),
-    ("manipulator", "insert_ball"),
-    ("manipulator", "insert_peg"),
-    ("pendulum", "swingup"),
-    ("point_mass", "easy"),
-    ("point_mass", "hard"),
-    ("quadruped", "walk"),
-    ("quadruped", "run"),
-    ("quadruped", "escape"),
-    ("quadruped", "fetch"),
-    ("reacher", "easy"),
-    ("reacher", "hard"),
-    ("stacker", "stack_2"),
-    ("stacker", "stack_4"),
-    ("swimmer", "swimmer6"),
-    ("swimmer", "swimmer15"),
-    ("walker", "stand"),
-    ("walker", "walk"),
-    ("walker", "run"),
-];
 
 /// The 20 tasks of the paper's Table 3, by user-facing name.
 pub const PAPER_TASKS: &[&str] = &[
@@ -173,7 +122,7 @@ fn make(domain: &str, task: &str) -> Task {
 
 /// Every task dm_control offers, paper tasks first.
 pub fn all() -> Vec<Task> {
-    let mut v: Vec<Task> = DM_CONTROL_TASKS.iter().map(|(d, t)| make(d, t)).collect();
+    let mut v: Vec<Task> = TASKS.iter().map(|e| make(e.domain, e.task)).collect();
     v.sort_by_key(|t| (!t.in_paper, t.name.clone()));
     v
 }
@@ -199,7 +148,15 @@ pub fn find(name: &str) -> Result<Task> {
     Err(CommonError::UnknownTask { name: name.to_string(), close: close.join(", ") })
 }
 
-/// Applies the per-task settings of the authors (REFERENCE.md section 3) to `cfg`.
+/// The table entry of a task that [`find`] or [`all`] returned.
+pub(crate) fn entry(t: &Task) -> &'static TaskEntry {
+    TASKS
+        .iter()
+        .find(|e| e.domain == t.domain && e.task == t.task)
+        .expect("every task comes from the table")
+}
+
+/// Applies the authors' per-task settings (module doc) to `cfg`.
 pub fn apply_preset(cfg: &mut Config, task_name: &str) -> Result<()> {
     let task = find(task_name)?;
     cfg.train.task = task.name.clone();

@@ -5,7 +5,10 @@
 Parses each Dockerfile with the PyPI package `dockerfile` (BuildKit's own parser) and
 checks what would otherwise only show at `docker build` time:
   - it parses, and every stage's base image is pinned to a tag (not :latest);
-  - every stage that installs runs scripts/setup (one way to install: the README's);
+  - the build stage installs through scripts/setup (one way to install: the README's),
+    and so does the actor's runtime stage;
+  - the learner's build stage builds the learner-only binary (scripts/build-learner-binary)
+    and its runtime stage installs no Python and runs that binary;
   - every COPY source from the build context exists and is not dropped by the
     Dockerfile's .dockerignore; the last stage copies deploy/bin and sets an ENTRYPOINT
     that exists in the repository;
@@ -56,10 +59,23 @@ def check(root, path, role):
     if len(stages) < 2:
         fail(path, 1, "expected a build stage and a runtime stage")
 
+    def runs(st):
+        return " && ".join(" ".join(c.value) for c in st if c.cmd == "RUN")
+
+    build, last = stages[0], stages[-1]
+    if "scripts/setup" not in runs(build):
+        fail(path, build[0].start_line, "the build stage must install through scripts/setup")
+    if role == "actor" and "scripts/setup" not in runs(last):
+        fail(path, last[0].start_line, "the actor's runtime stage must run scripts/setup")
+    if role == "learner":
+        if "scripts/build-learner-binary" not in runs(build):
+            fail(path, build[0].start_line, "the learner must be the learner-only binary (scripts/build-learner-binary)")
+        if "python" in runs(last) or "scripts/setup" in runs(last):
+            fail(path, last[0].start_line, "the learner's runtime stage must install no Python")
+        env = " ".join(" ".join(c.value) for c in last if c.cmd == "ENV")
+        if "target/learner-only/iqrl" not in env:
+            fail(path, last[0].start_line, "IQRL_BIN must name the learner-only binary")
     for st in stages:
-        runs = " && ".join(" ".join(c.value) for c in st if c.cmd == "RUN")
-        if "scripts/setup" not in runs:
-            fail(path, st[0].start_line, "every stage must install through scripts/setup")
         for c in st:
             if c.cmd not in ("COPY", "ADD"):
                 continue
@@ -75,7 +91,6 @@ def check(root, path, role):
                 if ignored(src, patterns):
                     fail(path, c.start_line, f"COPY source {src} is excluded by {ignore_file.name}")
 
-    last = stages[-1]
     entry = [c for c in last if c.cmd == "ENTRYPOINT"]
     if len(entry) != 1 or not entry[0].json:
         fail(path, last[0].start_line, "the runtime stage needs one exec-form ENTRYPOINT")

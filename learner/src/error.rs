@@ -6,9 +6,9 @@ pub enum LearnerError {
     /// Shared-crate errors (config, weights, tasks).
     #[error(transparent)]
     Common(#[from] iqrl_common::CommonError),
-    /// Environment errors from the actor crate.
+    /// The environments the synchronous trainer steps (or the policy acting in them).
     #[error(transparent)]
-    Actor(#[from] iqrl_actor::ActorError),
+    Env(iqrl_common::env::EnvError),
     /// A tensor operation failed inside libtorch.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),

@@ -19,13 +19,16 @@
 //!   batch, in % of the batch) and the last update's statistics (as in `train.csv`).
 //!
 //! `train.csv`, one row per `system.log_every_updates` updates; the writer chooses the
-//! columns; these are the spellings in use:
-//! - `update` (updates done), `rep_loss` (Eq. 5), `rep_cosine`, `critic_loss` (Eq. 6),
-//!   `actor_loss` (Eq. 7), `q_mean`, `q_std`, `q_min`, `q_max`, `target_mean`,
-//!   `rep_grad_norm`, `critic_grad_norm`, `explore_std`;
-//! - `replay_size`, `wall_s` (seconds since the run started), and in distributed runs
-//!   `updates_per_s`, `env_steps_per_s`, `weights_lag_mean`, `weights_lag_max` (learner
-//!   weights version minus the version actors act with).
+//! columns:
+//! - the synchronous trainer: `update` (updates done), `rep_loss` (Eq. 5), `rep_cosine`,
+//!   `critic_loss` (Eq. 6), `q_mean`, `q_std`, `q_min`, `q_max`, `target_mean`,
+//!   `rep_grad_norm`, `critic_grad_norm`, `actor_loss` (Eq. 7), `explore_std`,
+//!   `replay_size`, `wall_s` (seconds since the run started);
+//! - the learner service: the update's statistics only (`rep_loss` ... `actor_loss` as
+//!   above); its counters are in `status.json`.
+//!
+//! In the learner service's `eval.csv` the evaluator's report follows the first four
+//! columns: `weights_version` (the version evaluated; `env_step` is when it was made).
 //!
 //! # TensorBoard tags
 //! Each row is also written as one TensorBoard event at step `env_step` under `tb/`,

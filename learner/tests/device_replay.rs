@@ -5,8 +5,8 @@
 //! uniform over the slots that can start a window; a buffer read back from a file is
 //! copied whole. An agent's update sampled on the device equals its update on the host
 //! batch at the same starts, and as CUDA graphs (sampling captured) equals the eager
-//! update. On CPU the tensor ops run on the CPU device; the same checks run on CUDA
-//! when libtorch sees a GPU.
+//! update. On CPU the tensor ops run on the CPU device; the same checks on CUDA (and the
+//! CUDA graphs) are ignored tests, run where a GPU is (`--include-ignored`, bench/gpu.sh).
 
 mod support;
 
@@ -98,40 +98,38 @@ fn assert_same(host: &HostBatch, dev: &Batch, at: &str) {
     }
 }
 
-fn devices() -> Vec<Device> {
-    let mut d = vec![Device::Cpu];
-    if tch::Cuda::is_available() {
-        d.push(Device::Cuda(0));
-    } else {
-        support::say("CUDA part skipped: no CUDA device visible to libtorch");
-    }
-    d
+#[test]
+fn device_batches_equal_host_batches_at_the_same_starts_on_cpu() {
+    batches_equal_host_batches(Device::Cpu);
 }
 
 #[test]
-fn device_batches_equal_host_batches_at_the_same_starts() {
+#[ignore = "needs a CUDA device; bench/gpu.sh runs it (--include-ignored)"]
+fn device_batches_equal_host_batches_at_the_same_starts_on_cuda() {
+    batches_equal_host_batches(support::cuda_device());
+}
+
+fn batches_equal_host_batches(device: Device) {
     let _guard = support::lock();
-    for device in devices() {
-        tch::manual_seed(3);
-        // Window 4 with 3-step targets: ends inside and after the n-step part. The ring
-        // of 300 slots wraps many times over 3000 transitions.
-        let mut r = ReplayBuffer::new(300, OBS, ACT, 4);
-        let mut feeder = Feeder::new(9);
-        feeder.feed(&mut r, 40);
-        let mut d = DeviceReplay::new(&r, GAMMA, device);
-        for round in 0..60 {
-            d.sync(&mut r).unwrap();
-            assert_eq!(d.sampleable(), r.sampleable(), "round {round}");
-            let starts = d.draw_starts(64);
-            let at = slots_of(&starts);
-            // The host refuses a start that cannot begin a window.
-            let host = r.sample_at(&at, 3, GAMMA).unwrap();
-            assert_same(&host, &d.sample_at(&starts, 3), &format!("{device:?} round {round}"));
-            // Between syncs: from one transition (UTD 1) to more than the ring holds.
-            feeder.feed(&mut r, [1, 7, 50, 400][round % 4]);
-        }
-        assert!(d.sample(8, 3).is_ok());
+    tch::manual_seed(3);
+    // Window 4 with 3-step targets: ends inside and after the n-step part. The ring
+    // of 300 slots wraps many times over 3000 transitions.
+    let mut r = ReplayBuffer::new(300, OBS, ACT, 4);
+    let mut feeder = Feeder::new(9);
+    feeder.feed(&mut r, 40);
+    let mut d = DeviceReplay::new(&r, GAMMA, device);
+    for round in 0..60 {
+        d.sync(&mut r).unwrap();
+        assert_eq!(d.sampleable(), r.sampleable(), "round {round}");
+        let starts = d.draw_starts(64);
+        let at = slots_of(&starts);
+        // The host refuses a start that cannot begin a window.
+        let host = r.sample_at(&at, 3, GAMMA).unwrap();
+        assert_same(&host, &d.sample_at(&starts, 3), &format!("{device:?} round {round}"));
+        // Between syncs: from one transition (UTD 1) to more than the ring holds.
+        feeder.feed(&mut r, [1, 7, 50, 400][round % 4]);
     }
+    assert!(d.sample(8, 3).is_ok());
 }
 
 #[test]
@@ -216,32 +214,40 @@ fn device_cfg(device: Device) -> Config {
 }
 
 #[test]
-fn device_sampled_update_equals_the_update_on_the_host_batch_at_the_same_starts() {
+fn device_sampled_update_equals_the_update_on_the_host_batch_at_the_same_starts_on_cpu() {
+    sampled_update_equals_host_batch_update(Device::Cpu);
+}
+
+#[test]
+#[ignore = "needs a CUDA device; bench/gpu.sh runs it (--include-ignored)"]
+fn device_sampled_update_equals_the_update_on_the_host_batch_at_the_same_starts_on_cuda() {
+    sampled_update_equals_host_batch_update(support::cuda_device());
+}
+
+fn sampled_update_equals_host_batch_update(device: Device) {
     let _guard = support::lock();
-    for device in devices() {
-        let cfg = device_cfg(device);
-        let mut host_cfg = cfg.clone();
-        host_cfg.system.replay_sampling = ReplaySampling::Host;
-        let mut sampled = Agent::new(&cfg, &support::dims(), device).unwrap();
-        let mut oracle = Agent::new(&host_cfg, &support::dims(), device).unwrap();
-        assert!(sampled.samples_on_device() && !oracle.samples_on_device());
-        let mut r = support::replay(&cfg);
-        let mut r_oracle = r.clone();
-        let mut starts_of = DeviceReplay::new(&r_oracle, cfg.td3.gamma, device);
-        for step in 0..4u64 {
-            ingest(&mut r, step);
-            ingest(&mut r_oracle, step);
-            tch::manual_seed(70 + step as i64);
-            let a = sampled.update(&mut r).unwrap().values();
-            // The same draw from the same generator state, then the host's batch there.
-            tch::manual_seed(70 + step as i64);
-            starts_of.sync(&mut r_oracle).unwrap();
-            let starts = starts_of.draw_starts(cfg.td3.batch_size);
-            let at = slots_of(&starts);
-            let host = r_oracle.sample_at(&at, cfg.td3.n_step, cfg.td3.gamma).unwrap();
-            let b = oracle.update_on(&host.to_device(device, 7, 3)).values();
-            assert_close(&a, &b, 1e-5, &format!("{device:?} update {step}"));
-        }
+    let cfg = device_cfg(device);
+    let mut host_cfg = cfg.clone();
+    host_cfg.system.replay_sampling = ReplaySampling::Host;
+    let mut sampled = Agent::new(&cfg, &support::dims(), device).unwrap();
+    let mut oracle = Agent::new(&host_cfg, &support::dims(), device).unwrap();
+    assert!(sampled.samples_on_device() && !oracle.samples_on_device());
+    let mut r = support::replay(&cfg);
+    let mut r_oracle = r.clone();
+    let mut starts_of = DeviceReplay::new(&r_oracle, cfg.td3.gamma, device);
+    for step in 0..4u64 {
+        ingest(&mut r, step);
+        ingest(&mut r_oracle, step);
+        tch::manual_seed(70 + step as i64);
+        let a = sampled.update(&mut r).unwrap().values();
+        // The same draw from the same generator state, then the host's batch there.
+        tch::manual_seed(70 + step as i64);
+        starts_of.sync(&mut r_oracle).unwrap();
+        let starts = starts_of.draw_starts(cfg.td3.batch_size);
+        let at = slots_of(&starts);
+        let host = r_oracle.sample_at(&at, cfg.td3.n_step, cfg.td3.gamma).unwrap();
+        let b = oracle.update_on(&host.to_device(device, 7, 3)).values();
+        assert_close(&a, &b, 1e-5, &format!("{device:?} update {step}"));
     }
 }
 
@@ -249,10 +255,10 @@ fn device_sampled_update_equals_the_update_on_the_host_batch_at_the_same_starts(
 /// device-sampled updates from the same generator state (the graph's draws take the
 /// generator's offsets in the same order as eager ones).
 #[test]
-fn graphed_device_sampling_equals_eager_when_a_gpu_is_present() {
-    let Some(_) = support::cuda_cfg_or_skip() else { return };
+#[ignore = "needs a CUDA device; bench/gpu.sh runs it (--include-ignored)"]
+fn graphed_device_sampling_equals_eager_on_cuda() {
+    let device = support::cuda_device();
     let _guard = support::lock();
-    let device = Device::Cuda(0);
     let mut cfg = device_cfg(device);
     cfg.system.cuda_graphs = true;
     cfg.system.replay_sampling = ReplaySampling::Auto;

@@ -1,6 +1,7 @@
 //! `iqrl actor`: one actor process (train or eval role). Asks the learner what it
-//! trains, loads that task, registers, then runs the loop of `iqrl_actor::worker`.
-//! Prints one JSON summary line on stdout when it stops.
+//! trains, loads that task, registers, then runs the loop of `iqrl_actor::rollout`
+//! with the chunk size and window of the learner's `[distributed]` config (unless the
+//! flags say otherwise). Prints one JSON summary line on stdout when it stops.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -10,7 +11,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use iqrl_actor::client::{ClientOptions, Link};
-use iqrl_actor::worker::{self, WorkerOptions};
+use iqrl_actor::rollout::{self, RolloutOptions};
 use iqrl_common::proto::{RegisterRequest, Role as ProtoRole, PROTOCOL_VERSION};
 
 /// What the actor does.
@@ -44,12 +45,14 @@ pub struct ActorArgs {
     /// Name on the learner's certificate (default: the URL's host).
     #[arg(long)]
     pub tls_domain: Option<String>,
-    /// Agent steps per env in one chunk.
-    #[arg(long, default_value_t = 50)]
-    pub chunk_steps: usize,
-    /// Chunks that may wait unacknowledged before the actor pauses.
-    #[arg(long, default_value_t = 4)]
-    pub window: usize,
+    /// Agent steps per env in one chunk (default: the learner's
+    /// `distributed.chunk_steps`, 50 unless configured).
+    #[arg(long)]
+    pub chunk_steps: Option<usize>,
+    /// Chunks that may wait unacknowledged before the actor pauses (default: the
+    /// learner's `distributed.window`, 4 unless configured).
+    #[arg(long)]
+    pub window: Option<usize>,
     /// Stop after this many env steps of this actor (0: until the learner is done).
     #[arg(long, default_value_t = 0)]
     pub max_env_steps: u64,
@@ -81,7 +84,8 @@ pub fn run(a: ActorArgs) -> anyhow::Result<()> {
         },
         tls_domain: a.tls_domain.clone(),
         give_up_after: Duration::from_secs(a.give_up_after),
-        window: a.window,
+        // Set again once registration tells the learner's `distributed.window`.
+        window: a.window.unwrap_or(iqrl_common::config::DistributedConfig::default().window),
         chaos_reconnect_every: a.chaos_reconnect_every,
         interrupt: stop.clone(),
     };
@@ -112,14 +116,18 @@ pub fn run(a: ActorArgs) -> anyhow::Result<()> {
     let (link, reply) = Link::start(opts, request, a.role == Role::Train)?;
     let cfg = iqrl_common::Config::from_toml_str(&reply.config_toml)
         .context("the learner sent a config this actor cannot read")?;
-    tracing::info!(actor = reply.actor_id, role = ?a.role, envs = num_envs, "registered");
+    let d = &cfg.distributed;
+    let (chunk_steps, window) =
+        (a.chunk_steps.unwrap_or(d.chunk_steps), a.window.unwrap_or(d.window));
+    link.set_window(window);
+    tracing::info!(actor = reply.actor_id, role = ?a.role, envs = num_envs, chunk_steps, window, "registered");
     let summary = match a.role {
         Role::Train => {
-            let w =
-                WorkerOptions { chunk_steps: a.chunk_steps.max(1), max_env_steps: a.max_env_steps };
-            worker::train(&link, &reply, &cfg, &w, &stop)?
+            let o =
+                RolloutOptions { chunk_steps: chunk_steps.max(1), max_env_steps: a.max_env_steps };
+            rollout::train(&link, &reply, &cfg, &o, &stop)?
         }
-        Role::Eval => worker::eval(&link, &reply, &cfg, &stop)?,
+        Role::Eval => rollout::eval(&link, &reply, &cfg, &stop)?,
     };
     println!("{}", serde_json::to_string(&summary)?);
     if stop.load(Ordering::SeqCst) {

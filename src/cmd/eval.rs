@@ -1,8 +1,9 @@
 //! `iqrl eval`: evaluate a checkpoint, optionally saving a video.
 //!
 //! Runs `--episodes` deterministic episodes (noise 0) of the run's task in lockstep,
-//! seeded like the trainer's evaluator (`env_seed(run seed, EVAL_ACTOR_ID, i)`), and
-//! prints the mean and population std of the undiscounted return. `--video FILE`
+//! seeded like the trainer's evaluator (`env_seed(run seed, EVAL_ACTOR_ID, i)`) and with
+//! the trainer's evaluation routine ([`run_episodes`]), and prints the mean and
+//! population std of the undiscounted return. `--video FILE`
 //! renders episode 0 from camera 0: `.mp4` (H.264 through Debian's `ffmpeg`, raw RGB
 //! frames piped to it) or `.gif` (encoded in-process, no external program).
 
@@ -12,8 +13,8 @@ use std::process::{Command, Stdio};
 
 use anyhow::{bail, Context};
 use clap::Args;
-use iqrl_actor::env::{env_seed, Frame, VecEnv};
-use iqrl_learner::train::EVAL_ACTOR_ID;
+use iqrl_actor::env::{Frame, VecEnv};
+use iqrl_common::env::{env_seeds, mean_std, run_episodes, EVAL_ACTOR_ID};
 use tch::Tensor;
 
 use super::policy::LoadedPolicy;
@@ -67,37 +68,28 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     crate::logfile::attach(&iqrl_common::rundir::RunDir::open(&a.run_dir)?.log_path("eval"))?;
     tracing::info!(checkpoint = %loaded.checkpoint.display(), episodes = a.episodes, "eval");
     let t = &loaded.cfg.train;
-    let seeds: Vec<u64> =
-        (0..a.episodes as u64).map(|i| env_seed(t.seed, EVAL_ACTOR_ID, i)).collect();
+    let seeds = env_seeds(t.seed, EVAL_ACTOR_ID, a.episodes);
     let mut env = VecEnv::with_seeds(&t.task, &seeds, t.action_repeat)?;
     let (w, h) = a.video_size;
     let mut frames: Vec<Frame> = Vec::new();
-    let k = env.num_envs();
-    let (od, ad) = (loaded.spec.obs_dim as i64, loaded.spec.action_dim);
-    let mut returns = vec![0f64; k];
-    let mut obs = env.reset()?;
-    if video.is_some() {
-        frames.push(env.render(0, h, w)?);
-    }
-    loop {
-        let a_t = loaded.policy.act(&Tensor::from_slice(&obs).view([k as i64, od]), 0.0);
-        let actions: Vec<f32> = Vec::try_from(a_t.flatten(0, -1))?;
-        debug_assert_eq!(actions.len(), k * ad);
-        let sb = env.step(&actions)?;
-        for (r, x) in returns.iter_mut().zip(&sb.reward) {
-            *r += f64::from(*x);
-        }
-        if video.is_some() {
-            frames.push(env.render(0, h, w)?);
-        }
-        // dm_control episodes have one fixed length, so the K envs end together.
-        if (0..k).any(|i| sb.done(i)) {
-            break;
-        }
-        obs = sb.obs;
-    }
-    let mean = returns.iter().sum::<f64>() / k as f64;
-    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / k as f64).sqrt();
+    let od = loaded.spec.obs_dim as i64;
+    let returns = run_episodes(
+        &mut env,
+        |obs| {
+            let k = (obs.len() as i64) / od;
+            let a_t = loaded.policy.act(&Tensor::from_slice(obs).view([k, od]), 0.0);
+            Ok(Vec::try_from(a_t.flatten(0, -1))?)
+        },
+        |env| {
+            if video.is_some() {
+                frames.push(env.render(0, h, w)?);
+            }
+            Ok(())
+        },
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    let k = returns.len();
+    let (mean, std) = mean_std(&returns);
     println!(
         "{}: return {mean:.1} +- {std:.1} (mean +- std over {k} episodes) at env step {} ({})",
         t.task,

@@ -56,10 +56,11 @@ pub fn run(a: ExportArgs) -> anyhow::Result<()> {
     std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
     println!(
-        "wrote {} ({} tensors, task {}, checkpoint at env step {})",
+        "wrote {} ({} tensors, task {}, {} at env step {})",
         a.out.display(),
         loaded.vs.variables().len(),
         loaded.spec.task,
+        loaded.checkpoint.display(),
         loaded.env_step
     );
     Ok(())

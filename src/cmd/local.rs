@@ -3,8 +3,11 @@
 //! learner reports the budget spent and the final evaluation) or on Ctrl-C (SIGTERM to
 //! every child: the learner writes its final checkpoint).
 //!
-//! With no flags it trains the default task with the default budget, chosen so that
-//! the eval return rises clearly within about 15 minutes on a 2-core CPU (see README).
+//! With no flags it trains [`DEFAULT_TASK`] for [`DEFAULT_ENV_STEPS`] env steps with
+//! [`DEFAULT_QUICK_SETS`], chosen so that the eval return rises clearly on a 2-core CPU
+//! (README, "Distributed mode", gives the time; `tests/distributed_parity.rs` asserts the
+//! rise). The run directory is `runs/<task>-local-<YYYYmmdd-HHMMSS>/` (UTC) unless
+//! `--run-dir` names one.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -52,7 +55,7 @@ pub struct LocalArgs {
     /// No evaluator process.
     #[arg(long)]
     pub no_eval: bool,
-    /// Run directory (default: system.runs_dir/<task>-local-<time>).
+    /// Run directory (default: runs/<task>-local-<YYYYmmdd-HHMMSS>, UTC).
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
     /// A TOML file with any subset of the config's keys.

@@ -1,6 +1,8 @@
 //! Subcommands of `iqrl`, one module each. Those that step dm_control (`train`, `actor`,
-//! `eval`, `bench env`) exist only with the `python` feature (the default); a learner-only
-//! build (`--no-default-features`, scripts/build-gpu-binary) leaves them out.
+//! `local`, `eval`, `bench env`) exist only with the `python` feature (the default); the
+//! learner-only build (`--no-default-features`, `scripts/build-learner-binary`) leaves
+//! them out and runs `learner`, `export`, `bench learner|ingest`, `config`, `tasks` and
+//! `plot` without libpython.
 
 #[cfg(feature = "python")]
 mod actor;
@@ -10,6 +12,7 @@ mod config;
 mod eval;
 mod export;
 mod learner;
+#[cfg(feature = "python")]
 mod local;
 mod plot;
 mod policy;
@@ -36,6 +39,7 @@ pub enum Command {
     #[cfg(feature = "python")]
     Actor(actor::ActorArgs),
     /// Start a learner, N actors and an evaluator as child processes on loopback.
+    #[cfg(feature = "python")]
     Local(local::LocalArgs),
     /// Evaluate a run's checkpoint; optionally save a rendered episode as a video.
     #[cfg(feature = "python")]
@@ -72,6 +76,7 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
         Command::Learner(a) => learner::run(a),
         #[cfg(feature = "python")]
         Command::Actor(a) => actor::run(a),
+        #[cfg(feature = "python")]
         Command::Local(a) => local::run(a),
         #[cfg(feature = "python")]
         Command::Eval(a) => eval::run(a),

@@ -1,23 +1,18 @@
 //! The policy of a run directory's checkpoint, as `iqrl eval` and `iqrl export` need it:
-//! the run's config, the task's spec, and an [`ActingPolicy`] holding the checkpoint's
-//! encoder and actor weights.
+//! the run's config, the task's spec (from the static table: no Python needed), and an
+//! [`ActingPolicy`] holding the checkpoint's encoder and actor weights.
 //!
 //! The checkpoint is read through the learner's own code (`checkpoint::load` into an
 //! `Agent` built from the run's config, then `Agent::acting_weights`), so what is
 //! evaluated and exported is exactly what the actors ran.
 
-// The learner-only build (`--no-default-features`) compiles this module without the
-// parts that step dm_control.
-#![cfg_attr(not(feature = "python"), allow(unused_imports, dead_code))]
-
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
-use iqrl_actor::env::EnvSpec;
+use anyhow::bail;
 use iqrl_common::nets::ActingPolicy;
 use iqrl_common::rundir::RunDir;
-use iqrl_common::{weights, Config};
-use iqrl_learner::agent::{Agent, AgentDims};
+use iqrl_common::{weights, Config, TaskSpec};
+use iqrl_learner::agent::Agent;
 use iqrl_learner::checkpoint;
 use tch::{nn, Device};
 
@@ -25,15 +20,17 @@ use tch::{nn, Device};
 pub struct LoadedPolicy {
     /// Its config.toml.
     pub cfg: Config,
-    /// The task's spec (from dm_control).
-    pub spec: EnvSpec,
+    /// The task's spec.
+    pub spec: TaskSpec,
     /// The checkpoint folder read.
     pub checkpoint: PathBuf,
     /// Env steps of the run when the checkpoint was written.
     pub env_step: u64,
     /// Holds the policy's variables (`encoder.*`, `actor.*`).
     pub vs: nn::VarStore,
-    /// The encoder and actor.
+    /// The encoder and actor (`iqrl eval` acts with them; the learner-only build has no
+    /// `iqrl eval`).
+    #[cfg_attr(not(feature = "python"), allow(dead_code))]
     pub policy: ActingPolicy,
 }
 
@@ -59,15 +56,8 @@ impl LoadedPolicy {
             }
         }
         let ckpt = find_checkpoint(&run, which)?;
-        let spec = iqrl_actor::env::probe(&cfg.train.task, cfg.train.action_repeat)
-            .with_context(|| format!("reading the spec of task {}", cfg.train.task))?;
-        let dims = AgentDims {
-            obs_dim: spec.obs_dim,
-            action_dim: spec.action_dim,
-            action_low: spec.action_low.clone(),
-            action_high: spec.action_high.clone(),
-        };
-        let mut agent = Agent::new(&cfg, &dims, Device::Cpu)?;
+        let spec = TaskSpec::of(&cfg.train.task, cfg.train.action_repeat)?;
+        let mut agent = Agent::new(&cfg, &spec, Device::Cpu)?;
         let (extra, _) = checkpoint::load(&ckpt, &mut agent).map_err(|e| {
             anyhow::anyhow!(
                 "checkpoint {} is corrupt, incomplete or not of this run's task {} \

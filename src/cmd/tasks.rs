@@ -1,7 +1,8 @@
-//! `iqrl tasks`: every task with its sizes, read from dm_control itself (all tasks
-//! loaded once, in one embedded interpreter).
+//! `iqrl tasks`: every task with its sizes, from the static table of dm_control's specs
+//! ([`TaskSpec::of`]; the actor crate's spec test checks it against dm_control itself).
 
 use clap::Args;
+use iqrl_common::TaskSpec;
 use serde::Serialize;
 
 /// Flags of `iqrl tasks`.
@@ -41,23 +42,21 @@ struct ObsKey {
 pub fn run(a: TasksArgs) -> anyhow::Result<()> {
     let tasks: Vec<_> =
         iqrl_common::tasks::all().into_iter().filter(|t| !a.paper || t.in_paper).collect();
-    let names: Vec<&str> = tasks.iter().map(|t| t.name.as_str()).collect();
-    let infos = iqrl_actor::env::describe(&names, 1)?;
-    let rows: Vec<Row> = tasks
-        .into_iter()
-        .zip(infos)
-        .map(|(t, i)| Row {
+    let mut rows = Vec::with_capacity(tasks.len());
+    for t in tasks {
+        let s = TaskSpec::of(&t.name, 1)?;
+        rows.push(Row {
             name: t.name,
-            obs_dim: i.spec.obs_dim,
-            action_dim: i.spec.action_dim,
+            obs_dim: s.obs_dim,
+            action_dim: s.action_dim,
             tier: t.tier.as_str(),
             domain: t.domain,
             task: t.task,
             in_paper: t.in_paper,
-            episode_env_steps: i.episode_env_steps,
-            obs_keys: i.obs_keys.into_iter().map(|(key, shape)| ObsKey { key, shape }).collect(),
-        })
-        .collect();
+            episode_env_steps: s.episode_env_steps,
+            obs_keys: s.obs_keys.into_iter().map(|(key, shape)| ObsKey { key, shape }).collect(),
+        });
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());

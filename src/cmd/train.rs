@@ -1,8 +1,13 @@
-//! `iqrl train`: the synchronous trainer (paper Algorithm 1 in one process).
+//! `iqrl train`: the synchronous trainer (paper Algorithm 1 in one process) on
+//! dm_control: K = `system.envs_per_actor` training environments (actor 0 of the run's
+//! seeds) and one evaluation environment per `train.eval_episodes`.
 
 use clap::Args;
+use iqrl_actor::env::VecEnv;
 use iqrl_common::config::Override;
+use iqrl_common::env::{env_seeds, EVAL_ACTOR_ID};
 use iqrl_common::rundir::RunDir;
+use iqrl_learner::sync_trainer::SyncTrainer;
 
 use super::ConfigFlags;
 
@@ -38,7 +43,11 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let run = RunDir::create(&cfg, a.run_dir.as_deref())?;
     crate::logfile::attach(&run.log_path("train"))?;
     println!("RUN_DIR {}", run.root().display());
-    let mut trainer = iqrl_learner::train::SyncTrainer::new(cfg, run)?;
+    let t = &cfg.train;
+    let env = VecEnv::new(&t.task, cfg.system.envs_per_actor, t.seed, 0, t.action_repeat)?;
+    let eval_seeds = env_seeds(t.seed, EVAL_ACTOR_ID, t.eval_episodes.max(1) as usize);
+    let eval_env = VecEnv::with_seeds(&t.task, &eval_seeds, t.action_repeat)?;
+    let mut trainer = SyncTrainer::new(cfg, run, env, eval_env)?;
     let evals = trainer.run()?;
     if let Some(last) = evals.last() {
         println!(

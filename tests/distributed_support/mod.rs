@@ -98,11 +98,19 @@ impl Drop for Proc {
     }
 }
 
+/// The `iqrl` binary this test was built with (the default build, with Python).
+pub const IQRL: &str = env!("CARGO_BIN_EXE_iqrl");
+
 /// Starts `iqrl ARGS` with stdout and stderr in files under `dir`.
 pub fn spawn(dir: &Path, name: &str, args: &[String]) -> Proc {
+    spawn_bin(Path::new(IQRL), dir, name, args)
+}
+
+/// Starts `BIN ARGS` (an `iqrl` binary) with stdout and stderr in files under `dir`.
+pub fn spawn_bin(bin: &Path, dir: &Path, name: &str, args: &[String]) -> Proc {
     let out = dir.join(format!("{name}.out"));
     let err = dir.join(format!("{name}.err"));
-    let child = Command::new(env!("CARGO_BIN_EXE_iqrl"))
+    let child = Command::new(bin)
         .args(args)
         .env("IQRL_LOG", "info")
         .stdin(Stdio::null())
@@ -121,6 +129,17 @@ pub fn set_flags(sets: &[&str]) -> Vec<String> {
 /// A learner on `listen` (e.g. `127.0.0.1:0`), its run dir `dir/run`, and the address
 /// it bound.
 pub fn learner(dir: &Path, name: &str, listen: &str, extra: &[String]) -> (Proc, String) {
+    learner_of(Path::new(IQRL), dir, name, listen, extra)
+}
+
+/// [`learner`] run by the `iqrl` binary `bin`.
+pub fn learner_of(
+    bin: &Path,
+    dir: &Path,
+    name: &str,
+    listen: &str,
+    extra: &[String],
+) -> (Proc, String) {
     let addr_file = dir.join(format!("{name}.addr"));
     let _ = std::fs::remove_file(&addr_file);
     let mut args: Vec<String> = vec![
@@ -131,7 +150,7 @@ pub fn learner(dir: &Path, name: &str, listen: &str, extra: &[String]) -> (Proc,
         addr_file.display().to_string(),
     ];
     args.extend_from_slice(extra);
-    let mut p = spawn(dir, name, &args);
+    let mut p = spawn_bin(bin, dir, name, &args);
     let end = Instant::now() + Duration::from_secs(120);
     loop {
         if let Ok(a) = std::fs::read_to_string(&addr_file) {

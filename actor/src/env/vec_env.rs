@@ -5,14 +5,17 @@ use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
-use super::{check_repeat, env_seed, python, task_info, EnvSpec, Frame, StepBatch, TaskInfo};
+use iqrl_common::env::{env_seeds, BatchEnv, EnvError};
+use iqrl_common::TaskSpec;
+
+use super::{check_repeat, python, task_spec, Frame, StepBatch};
 use crate::error::{ActorError, Result};
 
 /// K environments of one task. The caller runs its policy for all K rows at once,
 /// then [`VecEnv::step`]s them; after an episode end it calls [`VecEnv::reset`]
 /// (dm_control's fixed time limit makes all K end on the same step).
 pub struct VecEnv {
-    info: TaskInfo,
+    spec: TaskSpec,
     num_envs: usize,
     seeds: Vec<u64>,
     /// The helper's `Batch` object.
@@ -24,7 +27,7 @@ pub struct VecEnv {
 impl std::fmt::Debug for VecEnv {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("VecEnv")
-            .field("task", &self.info.spec.task)
+            .field("task", &self.spec.task)
             .field("num_envs", &self.num_envs)
             .field("seeds", &self.seeds)
             .finish()
@@ -41,9 +44,7 @@ impl VecEnv {
         actor_id: u64,
         action_repeat: u32,
     ) -> Result<Self> {
-        let seeds: Vec<u64> =
-            (0..num_envs as u64).map(|i| env_seed(run_seed, actor_id, i)).collect();
-        Self::with_seeds(task, &seeds, action_repeat)
+        Self::with_seeds(task, &env_seeds(run_seed, actor_id, num_envs), action_repeat)
     }
 
     /// Loads one environment per seed (given directly to dm_control's `random`).
@@ -58,21 +59,21 @@ impl VecEnv {
             )));
         }
         let t = iqrl_common::tasks::find(task)?;
-        let (batch, info) = python::with_helper(|py, helper| {
+        let (batch, spec) = python::with_helper(|py, helper| {
             let batch = helper
                 .getattr("Batch")
                 .and_then(|c| {
                     c.call1((t.domain.as_str(), t.task.as_str(), seeds.to_vec(), action_repeat))
                 })
                 .map_err(|e| python::py_err(py, &t.name, e))?;
-            let spec = batch.getattr("spec").map_err(|e| python::py_err(py, &t.name, e))?;
-            let info = task_info(py, &t.name, &spec, action_repeat)?;
-            Ok((batch.unbind(), info))
+            let d = batch.getattr("spec").map_err(|e| python::py_err(py, &t.name, e))?;
+            let spec = task_spec(py, &t.name, &d, action_repeat)?;
+            Ok((batch.unbind(), spec))
         })?;
-        tracing::debug!(task = %t.name, num_envs = seeds.len(), obs_dim = info.spec.obs_dim,
-            action_dim = info.spec.action_dim, "environments loaded");
+        tracing::debug!(task = %t.name, num_envs = seeds.len(), obs_dim = spec.obs_dim,
+            action_dim = spec.action_dim, "environments loaded");
         Ok(Self {
-            info,
+            spec,
             num_envs: seeds.len(),
             seeds: seeds.to_vec(),
             batch,
@@ -80,14 +81,9 @@ impl VecEnv {
         })
     }
 
-    /// The task's spec.
-    pub fn spec(&self) -> &EnvSpec {
-        &self.info.spec
-    }
-
-    /// The spec with the observation layout.
-    pub fn info(&self) -> &TaskInfo {
-        &self.info
+    /// The task's spec, as this dm_control states it.
+    pub fn spec(&self) -> &TaskSpec {
+        &self.spec
     }
 
     /// K.
@@ -103,7 +99,7 @@ impl VecEnv {
     /// Starts a new episode in every env; returns the first observations
     /// (`K * obs_dim`, row-major).
     pub fn reset(&mut self) -> Result<Vec<f32>> {
-        let n = self.num_envs * self.info.spec.obs_dim;
+        let n = self.num_envs * self.spec.obs_dim;
         let mut buf = self.call("reset", ())?;
         buf.truncate(n);
         self.ended.iter_mut().for_each(|e| *e = false);
@@ -117,12 +113,12 @@ impl VecEnv {
         if let Some(i) = self.ended.iter().position(|&e| e) {
             return Err(ActorError::EnvUsage(format!(
                 "{}: env {i} stepped before reset() or after its episode ended; call reset()",
-                self.info.spec.task
+                self.spec.task
             )));
         }
         let bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_ne_bytes()).collect();
         let buf = self.call("step", (BytesArg(bytes),))?;
-        let (k, n) = (self.num_envs, self.num_envs * self.info.spec.obs_dim);
+        let (k, n) = (self.num_envs, self.num_envs * self.spec.obs_dim);
         let flags = |off: usize| {
             buf[n + off * k..n + (off + 1) * k].iter().map(|&x| x != 0.0).collect::<Vec<bool>>()
         };
@@ -158,7 +154,7 @@ impl VecEnv {
                 self.num_envs
             )));
         }
-        let task = &self.info.spec.task;
+        let task = &self.spec.task;
         let rgb = python::with_helper(|py, _| {
             let out = self
                 .batch
@@ -182,9 +178,9 @@ impl VecEnv {
     where
         A: for<'py> pyo3::call::PyCallArgs<'py>,
     {
-        let task = &self.info.spec.task;
+        let task = &self.spec.task;
         let k = self.num_envs;
-        let want = k * self.info.spec.obs_dim + 3 * k;
+        let want = k * self.spec.obs_dim + 3 * k;
         python::with_helper(|py, _| {
             let out = self
                 .batch
@@ -207,7 +203,7 @@ impl VecEnv {
 
     /// Length, NaN and bounds of a batch of actions.
     fn check_actions(&self, actions: &[f32]) -> Result<()> {
-        let s = &self.info.spec;
+        let s = &self.spec;
         if actions.len() != self.num_envs * s.action_dim {
             return Err(ActorError::InvalidAction(format!(
                 "{}: got {} action values, expected {} envs x {} = {}",
@@ -231,6 +227,24 @@ impl VecEnv {
             }
         }
         Ok(())
+    }
+}
+
+impl BatchEnv for VecEnv {
+    fn spec(&self) -> &TaskSpec {
+        &self.spec
+    }
+
+    fn num_envs(&self) -> usize {
+        self.num_envs
+    }
+
+    fn reset(&mut self) -> Result<Vec<f32>, EnvError> {
+        Ok(VecEnv::reset(self)?)
+    }
+
+    fn step(&mut self, actions: &[f32]) -> Result<StepBatch, EnvError> {
+        Ok(VecEnv::step(self, actions)?)
     }
 }
 

@@ -29,25 +29,13 @@ use tch::{Device, Kind, Tensor};
 use iqrl_common::config::{Config, LossSign, ReplaySampling, TargetEncoder};
 use iqrl_common::nets::{Actor, CriticEnsemble, Dynamics, Encoder, LayerInit, Mlp};
 use iqrl_common::weights;
+use iqrl_common::TaskSpec;
 
 pub use graphed::BatchSource;
 pub use optim::Adam;
 
 use crate::error::{LearnerError, Result};
 use crate::replay::{Batch, DeviceReplay, ReplayBuffer};
-
-/// What the agent needs to know about the environment.
-#[derive(Debug, Clone, PartialEq)]
-pub struct AgentDims {
-    /// Observation size.
-    pub obs_dim: usize,
-    /// Action size.
-    pub action_dim: usize,
-    /// Lower action bounds, `[act]`.
-    pub action_low: Vec<f32>,
-    /// Upper action bounds, `[act]`.
-    pub action_high: Vec<f32>,
-}
 
 /// Window length the replay must serve for `cfg`: `max(H, n)` (n alone without
 /// representation learning).
@@ -158,7 +146,7 @@ struct Representation {
 #[derive(Debug)]
 pub struct Agent {
     cfg: Config,
-    dims: AgentDims,
+    dims: TaskSpec,
     device: Device,
     rep_vs: nn::VarStore,
     encoder: Encoder,
@@ -207,9 +195,9 @@ fn hard_copy(target: &mut nn::VarStore, online: &nn::VarStore) {
 }
 
 impl Agent {
-    /// A fresh agent for `cfg` and `dims` on `device`. Seeds libtorch's RNG with
-    /// `cfg.train.seed` first, so the same seed gives the same weights and noise.
-    pub fn new(cfg: &Config, dims: &AgentDims, device: Device) -> Result<Self> {
+    /// A fresh agent for `cfg` and the task `dims` on `device`. Seeds libtorch's RNG
+    /// with `cfg.train.seed` first, so the same seed gives the same weights and noise.
+    pub fn new(cfg: &Config, dims: &TaskSpec, device: Device) -> Result<Self> {
         cfg.validate()?;
         tch::manual_seed(cfg.train.seed as i64);
         let (obs, act) = (dims.obs_dim as i64, dims.action_dim as i64);
@@ -302,8 +290,8 @@ impl Agent {
         &self.cfg
     }
 
-    /// Environment sizes.
-    pub fn dims(&self) -> &AgentDims {
+    /// The task's sizes and bounds.
+    pub fn dims(&self) -> &TaskSpec {
         &self.dims
     }
 

@@ -28,10 +28,13 @@ use rand::Rng;
 use crate::error::{LearnerError, Result};
 
 mod batch;
+mod change_log;
 mod device;
 mod file;
 
 pub use batch::{Batch, HostBatch};
+pub(crate) use change_log::Changes;
+use change_log::MirrorLog;
 pub use device::DeviceReplay;
 
 const HAS_TRANSITION: u8 = 1;
@@ -95,91 +98,6 @@ pub struct ReplayBuffer {
     mirror: Option<MirrorLog>,
 }
 
-/// The changes a device mirror has not copied yet, and the list of READY slots that it
-/// draws window starts from (uniform over a dense list needs no rejection loop, which a
-/// device cannot run without syncing).
-#[derive(Debug, Clone, Default)]
-struct MirrorLog {
-    /// The [`DeviceReplay`] this log is kept for (its id); another copy that asks gets a
-    /// full copy and the log from then on, so two copies never miss changes silently.
-    owner: u64,
-    /// Slots whose contents changed (with repeats).
-    slots: Vec<u32>,
-    /// The READY slots, in no order.
-    ready_list: Vec<u32>,
-    /// Each held slot's position in `ready_list` (`u32::MAX`: not in it).
-    ready_pos: Vec<u32>,
-    /// Positions of `ready_list` that changed (with repeats).
-    positions: Vec<u32>,
-    /// Everything is to be copied (the log outgrew the ring).
-    full: bool,
-}
-
-impl MirrorLog {
-    /// A log that starts now (its owner copies everything once: [`Changes::All`]).
-    fn from_flags(flags: &[u8], owner: u64) -> Self {
-        let ready_pos = vec![u32::MAX; flags.len()];
-        let mut log = Self { owner, ready_pos, ..Self::default() };
-        for (slot, f) in flags.iter().enumerate() {
-            if f & READY != 0 {
-                log.ready_pos[slot] = log.ready_list.len() as u32;
-                log.ready_list.push(slot as u32);
-            }
-        }
-        log
-    }
-
-    /// A changed slot; past `capacity` logged changes a full copy is cheaper.
-    fn touch(&mut self, slot: usize, capacity: usize) {
-        if self.full {
-            return;
-        }
-        self.slots.push(slot as u32);
-        if self.slots.len() > capacity {
-            self.full = true;
-            self.slots.clear();
-            self.positions.clear();
-        }
-    }
-
-    fn add_ready(&mut self, slot: usize) {
-        let p = self.ready_list.len();
-        self.ready_list.push(slot as u32);
-        self.ready_pos[slot] = p as u32;
-        if !self.full {
-            self.positions.push(p as u32);
-        }
-    }
-
-    /// Swap-removes `slot` from the list (the last entry takes its place).
-    fn remove_ready(&mut self, slot: usize) {
-        let p = self.ready_pos[slot] as usize;
-        self.ready_pos[slot] = u32::MAX;
-        let last = self.ready_list.pop().expect("a READY slot is listed");
-        if last as usize != slot {
-            self.ready_list[p] = last;
-            self.ready_pos[last as usize] = p as u32;
-            if !self.full {
-                self.positions.push(p as u32);
-            }
-        }
-    }
-}
-
-/// What a device mirror has to copy, from [`ReplayBuffer::take_changes`].
-#[derive(Debug)]
-pub(crate) enum Changes {
-    /// Every held slot and the whole READY list.
-    All,
-    /// Only these.
-    Some {
-        /// Changed slots, sorted, without repeats.
-        slots: Vec<u32>,
-        /// Changed positions of the READY list below its length, sorted.
-        positions: Vec<u32>,
-    },
-}
-
 impl ReplayBuffer {
     /// A buffer of `capacity` slots for windows of `window` = max(H, n) transitions.
     pub fn new(capacity: usize, obs_dim: usize, action_dim: usize, window: usize) -> Self {
@@ -212,36 +130,6 @@ impl ReplayBuffer {
     /// Whether `slot` can start a window now.
     pub fn is_ready(&self, slot: usize) -> bool {
         self.flags.get(slot).is_some_and(|f| f & READY != 0)
-    }
-
-    /// The changes since the last call by the device copy `owner`; its first call (and
-    /// the first after a buffer was read from a file, or another copy asked) asks for a
-    /// full copy and starts the log.
-    pub(crate) fn take_changes(&mut self, owner: u64) -> Changes {
-        let log = match self.mirror.as_mut() {
-            Some(log) if log.owner == owner => log,
-            _ => {
-                self.mirror = Some(MirrorLog::from_flags(&self.flags, owner));
-                return Changes::All;
-            }
-        };
-        let mut slots = std::mem::take(&mut log.slots);
-        let mut positions = std::mem::take(&mut log.positions);
-        if std::mem::take(&mut log.full) {
-            return Changes::All;
-        }
-        slots.sort_unstable();
-        slots.dedup();
-        let listed = log.ready_list.len() as u32;
-        positions.retain(|&p| p < listed);
-        positions.sort_unstable();
-        positions.dedup();
-        Changes::Some { slots, positions }
-    }
-
-    /// The READY slots in the order a device mirror lists them (after [`Self::take_changes`]).
-    pub(crate) fn ready_list(&self) -> &[u32] {
-        self.mirror.as_ref().map_or(&[], |m| &m.ready_list)
     }
 
     /// Transitions held (slots with an action out of them).
@@ -282,10 +170,7 @@ impl ReplayBuffer {
             + self.flags.capacity()
             + self.next.capacity() * 4
             + self.stamp.capacity() * 8
-            + self.mirror.as_ref().map_or(0, |m| {
-                (m.ready_list.capacity() + m.ready_pos.capacity()) * 4
-                    + (m.slots.capacity() + m.positions.capacity()) * 4
-            })
+            + self.mirror.as_ref().map_or(0, MirrorLog::bytes)
     }
 
     /// Writes one observation into the next slot, overwriting the oldest when full.
@@ -310,7 +195,7 @@ impl ReplayBuffer {
             self.next.push(0);
             self.stamp.push(stamp);
             if let Some(log) = self.mirror.as_mut() {
-                log.ready_pos.push(u32::MAX);
+                log.add_slot();
             }
         } else {
             let f = self.flags[slot];

@@ -1,8 +1,10 @@
-//! [`Backend`]s of the learner thread: [`AgentBackend`] (the iQRL agent and its replay
+//! [`Backend`]s of the learner loop: [`AgentBackend`] (the iQRL agent and its replay
 //! buffer, what `iqrl learner` runs) and [`ReplayOnly`] (a replay buffer without
 //! learning, what `iqrl bench ingest` measures storing into).
 
-use super::core::Backend;
+use iqrl_common::TaskSpec;
+
+use super::learner_loop::Backend;
 use crate::replay::ReplayBuffer;
 
 /// Stores into a real replay buffer and never learns; weights are a fixed blob.
@@ -11,6 +13,9 @@ pub struct ReplayOnly {
     pub replay: ReplayBuffer,
     /// What `acting_weights` returns.
     pub weights: Vec<u8>,
+    /// Called each time a weights version is made, before it is published (the ingest
+    /// bench times the broadcast from here).
+    pub on_publish: Option<Box<dyn FnMut() + Send>>,
 }
 
 impl Backend for ReplayOnly {
@@ -27,6 +32,9 @@ impl Backend for ReplayOnly {
     }
 
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {
+        if let Some(f) = self.on_publish.as_mut() {
+            f();
+        }
         Ok(self.weights.clone())
     }
 
@@ -53,21 +61,15 @@ impl AgentBackend {
     /// `run` with the service state saved beside it.
     pub fn open(
         cfg: &iqrl_common::Config,
-        spec: &iqrl_actor::env::EnvSpec,
+        spec: &TaskSpec,
         run: &iqrl_common::rundir::RunDir,
         resume: bool,
-    ) -> crate::Result<(Self, Option<super::core::ServiceState>)> {
-        let device = crate::train::parse_device(&cfg.system.device)?;
+    ) -> crate::Result<(Self, Option<super::state::ServiceState>)> {
+        let device = crate::device::device_of(cfg)?;
         if cfg.system.torch_threads > 0 {
             tch::set_num_threads(cfg.system.torch_threads);
         }
-        let dims = crate::agent::AgentDims {
-            obs_dim: spec.obs_dim,
-            action_dim: spec.action_dim,
-            action_low: spec.action_low.clone(),
-            action_high: spec.action_high.clone(),
-        };
-        let agent = crate::agent::Agent::new(cfg, &dims, device)?;
+        let agent = crate::agent::Agent::new(cfg, spec, device)?;
         let replay = ReplayBuffer::new(
             cfg.td3.buffer_size,
             spec.obs_dim,
@@ -85,7 +87,7 @@ impl AgentBackend {
         Ok((me, state))
     }
 
-    fn restore(&mut self) -> crate::Result<super::core::ServiceState> {
+    fn restore(&mut self) -> crate::Result<super::state::ServiceState> {
         let dir = self.run.checkpoints_dir();
         let Some(path) = crate::checkpoint::latest(&dir)? else {
             return Err(crate::LearnerError::Checkpoint(format!(

@@ -15,8 +15,10 @@ use iqrl_common::proto::{
 use tokio::sync::{oneshot, watch};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::core::{Command, Published};
-use super::validate::{self, TaskShape};
+use iqrl_common::TaskSpec;
+
+use super::state::{Command, Published};
+use super::validate;
 
 /// Writes one evaluation row: `(env_step, columns)`.
 pub type EvalSink = Arc<dyn Fn(u64, &[(&str, f64)]) + Send + Sync>;
@@ -26,18 +28,18 @@ pub type EvalSink = Arc<dyn Fn(u64, &[(&str, f64)]) + Send + Sync>;
 pub struct LearnerService {
     cmd: mpsc::Sender<Command>,
     published: watch::Receiver<Published>,
-    shape: Arc<TaskShape>,
+    shape: Arc<TaskSpec>,
     eval_sink: EvalSink,
     /// Envs per registered actor id, for validating chunks without the thread.
     envs: Arc<std::sync::Mutex<std::collections::HashMap<u64, usize>>>,
 }
 
 impl LearnerService {
-    /// A service in front of a learner thread.
+    /// A service in front of the learner loop, checking what actors send against `shape`.
     pub fn new(
         cmd: mpsc::Sender<Command>,
         published: watch::Receiver<Published>,
-        shape: TaskShape,
+        shape: TaskSpec,
         eval_sink: EvalSink,
     ) -> Self {
         Self { cmd, published, shape: Arc::new(shape), eval_sink, envs: Default::default() }
@@ -184,9 +186,7 @@ impl Learner for LearnerService {
         if let Some(j) = r.returns.iter().position(|x| !x.is_finite()) {
             return Err(Status::invalid_argument(format!("returns[{j}]: not a finite number")));
         }
-        let n = r.returns.len() as f64;
-        let mean = r.returns.iter().sum::<f64>() / n;
-        let std = (r.returns.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let (mean, std) = iqrl_common::env::mean_std(&r.returns);
         tracing::info!(
             env_step = r.version_env_step,
             version = r.weights_version,

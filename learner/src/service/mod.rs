@@ -1,30 +1,206 @@
 //! The gRPC learner service (`iqrl.v1.Learner`, `proto/iqrl/v1/learner.proto`) and the
-//! thread behind it.
+//! loop behind it, assembled by [`run`] from [`Settings`] (built from the config by
+//! [`Settings::from_config`]).
 //!
-//! - [`core`]: the learner thread, sole owner of replay, agent and counters; dedupes
-//!   chunks by sequence number, runs the rate limiter, publishes weights, checkpoints.
+//! - [`learner_loop`]: the learner loop, sole owner of replay, agent and counters, on
+//!   its own thread; dedupes chunks by sequence number, runs the rate limiter,
+//!   publishes weights, checkpoints.
+//! - [`state`]: its counters (saved in checkpoints), what it publishes, its commands.
 //! - [`grpc`]: the handlers (register, ingest, weights, evaluation reports).
 //! - [`validate`]: what is refused, with which status, naming which field.
-//! - [`backend`]: the [`core::Backend`] over the real agent and replay buffer.
+//! - [`backend`]: the [`learner_loop::Backend`]s: the real agent and replay buffer, and
+//!   a replay buffer alone.
 //!
 //! [`serve`] puts the handlers, the standard `grpc.health.v1` service, the bearer-token
 //! check and TLS on a bound listener until a shutdown future resolves.
 
 pub mod backend;
-pub mod core;
 pub mod grpc;
+pub mod learner_loop;
+pub mod state;
 pub mod validate;
 
 use std::future::Future;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::Duration;
 
 use iqrl_common::proto::learner_server::LearnerServer;
-use iqrl_common::proto::MAX_MESSAGE_BYTES;
+use iqrl_common::proto::{ExploreSettings, RegisterReply, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use iqrl_common::rundir::RunDir;
+use iqrl_common::{Config, TaskSpec};
+use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Status};
 
 pub use self::grpc::LearnerService;
+use self::learner_loop::{Backend, LearnerLoop, LoopSettings, TrainLog};
+use self::state::{Command, Published, ServiceState};
+use crate::error::{LearnerError, Result};
+use crate::metrics::RunLogger;
+use crate::rate_limit::RateLimiter;
+
+/// Everything [`run`] needs besides the backend.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// The task that registrations and chunks are checked against.
+    pub spec: TaskSpec,
+    /// The learner loop's settings.
+    pub learner_loop: LoopSettings,
+    /// Token and TLS.
+    pub security: Security,
+    /// Where `eval.csv`, `train.csv` (and the loop's `status.json`) go; `None`: nowhere.
+    pub run: Option<RunDir>,
+    /// Once the budget is spent and the last update done, wait up to this long for an
+    /// evaluation of the final weights before stopping.
+    pub wait_final_eval: Duration,
+}
+
+impl Settings {
+    /// The settings of a run of `cfg` (its `[distributed]` section included) on the task
+    /// `spec`, writing into `run` (`None`: writing nothing).
+    pub fn from_config(
+        cfg: &Config,
+        spec: TaskSpec,
+        run: Option<RunDir>,
+        security: Security,
+    ) -> Self {
+        let (t, d) = (&cfg.train, &cfg.distributed);
+        // The sync trainer's first round: the last random episode's steps.
+        let first_round =
+            if t.random_episodes > 0 { spec.episode_agent_steps().unwrap_or(1 << 20) } else { 0 };
+        let learner_loop = LoopSettings {
+            limiter: RateLimiter::new(
+                t.utd,
+                t.random_episodes as u64,
+                d.tolerance_steps,
+                first_round,
+            ),
+            action_repeat: t.action_repeat,
+            env_step_budget: t.env_steps,
+            publish_every_updates: d.publish_every_updates,
+            checkpoint_every_episodes: t.checkpoint_every_episodes as u64,
+            log_every_updates: cfg.system.log_every_updates,
+            register_template: RegisterReply {
+                run_seed: t.seed,
+                explore: Some(ExploreSettings {
+                    std_start: cfg.explore.std_start,
+                    std_end: cfg.explore.std_end,
+                    decay_episodes: cfg.explore.decay_episodes,
+                    random_episodes: t.random_episodes,
+                }),
+                config_toml: cfg.to_toml_string(),
+                protocol_version: PROTOCOL_VERSION,
+                ..Default::default()
+            },
+            status_path: run.as_ref().map(|r| r.root().join("status.json")),
+        };
+        Self {
+            spec,
+            learner_loop,
+            security,
+            run,
+            wait_final_eval: Duration::from_secs(d.wait_final_eval),
+        }
+    }
+}
+
+/// Serves the learner on `listener` until the run is done or `shutdown` resolves. It
+/// starts the learner loop on its own thread over `backend` (continuing from `resumed`,
+/// the counters of a checkpoint), serves the handlers beside the health service, and at
+/// the end stops the loop, which writes a final checkpoint; returns the loop's final
+/// counters. The run is done once the budget is spent, every owed update is done and,
+/// within [`Settings::wait_final_eval`], the final weights have been evaluated.
+pub async fn run<B: Backend>(
+    listener: tokio::net::TcpListener,
+    settings: Settings,
+    backend: B,
+    resumed: Option<ServiceState>,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<ServiceState> {
+    let Settings { spec, learner_loop, security, run, wait_final_eval } = settings;
+    let logger = run.as_ref().map(RunLogger::new).transpose()?.map(Arc::new);
+    let reported_version = Arc::new(AtomicU64::new(0));
+    let eval_sink: grpc::EvalSink = {
+        let (logger, reported) = (logger.clone(), reported_version.clone());
+        Arc::new(move |env_step, cols| {
+            if let Some(Err(e)) = logger.as_ref().map(|l| l.eval(env_step, cols)) {
+                tracing::error!(error = %e, "cannot write eval.csv");
+            }
+            let v = cols.iter().find(|c| c.0 == "weights_version").map_or(0, |c| c.1 as u64);
+            reported.fetch_max(v, Ordering::SeqCst);
+        })
+    };
+    let train_log: Option<TrainLog> = logger.map(|logger| -> TrainLog {
+        Box::new(move |step, stats| {
+            let cols: Vec<(&str, f64)> = stats.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+            if let Err(e) = logger.train(step, &cols) {
+                tracing::error!(error = %e, "cannot write train.csv");
+            }
+        })
+    });
+    let (pub_tx, pub_rx) = watch::channel(Published::default());
+    let (cmd_tx, cmd_rx) = mpsc::channel::<Command>();
+    let the_loop = LearnerLoop::new(backend, learner_loop, resumed, pub_tx, train_log);
+    let loop_thread = std::thread::Builder::new()
+        .name("learner".into())
+        .spawn(move || the_loop.run(cmd_rx))
+        .map_err(|e| LearnerError::Service(format!("starting the learner thread: {e}")))?;
+    let service = LearnerService::new(cmd_tx.clone(), pub_rx.clone(), spec, eval_sink);
+    let stop = async move {
+        tokio::select! {
+            _ = shutdown => {},
+            _ = run_done(pub_rx, reported_version, wait_final_eval) => {
+                tracing::info!("run done");
+            }
+        }
+        // The loop refuses what waits, checkpoints and exits; that closes the weights
+        // and ingest streams so the server can finish.
+        let _ = cmd_tx.send(Command::Shutdown);
+    };
+    tracing::info!(tls = security.tls.is_some(), token = security.token.is_some(), "serving");
+    let served = serve(listener, service, &security, stop).await;
+    let state = tokio::task::spawn_blocking(move || loop_thread.join())
+        .await
+        .map_err(|e| LearnerError::Service(format!("joining the learner thread: {e}")))?
+        .map_err(|_| LearnerError::Service("the learner thread panicked".into()))??;
+    served.map_err(|e| LearnerError::Service(format!("serving: {e}")))?;
+    tracing::info!(
+        env_steps = state.env_steps,
+        updates = state.updates,
+        episodes = state.episodes,
+        "learner stopped"
+    );
+    Ok(state)
+}
+
+/// Resolves once the final weights are published and then, within `wait_final_eval`,
+/// an evaluation of them has been reported; or at once when the loop has stopped (on an
+/// error, which the join then reports).
+async fn run_done(
+    mut published: watch::Receiver<Published>,
+    reported: Arc<AtomicU64>,
+    wait_final_eval: Duration,
+) {
+    let final_version = loop {
+        {
+            let p = published.borrow_and_update();
+            if p.is_final {
+                break p.version;
+            }
+        }
+        if published.changed().await.is_err() {
+            return;
+        }
+    };
+    let end = tokio::time::Instant::now() + wait_final_eval;
+    while tokio::time::Instant::now() < end && reported.load(Ordering::SeqCst) < final_version {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // Let actors read their last acks before the streams close.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+}
 
 /// Transport security of the service.
 #[derive(Debug, Clone, Default)]

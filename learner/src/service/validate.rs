@@ -2,29 +2,13 @@
 //! refused whole, and the refusal names the field (`segments[2].actions[7]`).
 
 use iqrl_common::proto::{RegisterRequest, TransitionChunk, PROTOCOL_VERSION};
+use iqrl_common::TaskSpec;
 use tonic::Status;
-
-/// What the learner's task looks like; chunks and registrations are checked against it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TaskShape {
-    /// Task as `domain-task`.
-    pub task: String,
-    /// Flattened observation length.
-    pub obs_dim: usize,
-    /// Action length.
-    pub action_dim: usize,
-    /// Lower action bounds.
-    pub action_low: Vec<f32>,
-    /// Upper action bounds.
-    pub action_high: Vec<f32>,
-    /// Env steps per agent step.
-    pub action_repeat: u32,
-}
 
 /// Refuses a registration that does not match the learner: an unknown protocol version
 /// or another task is FAILED_PRECONDITION (the actor must be changed), wrong sizes are
 /// INVALID_ARGUMENT.
-pub fn registration(req: &RegisterRequest, shape: &TaskShape) -> Result<(), Status> {
+pub fn registration(req: &RegisterRequest, shape: &TaskSpec) -> Result<(), Status> {
     if req.protocol_version != PROTOCOL_VERSION {
         return Err(Status::failed_precondition(format!(
             "protocol_version: the learner speaks {PROTOCOL_VERSION}, the actor sent {}; \
@@ -67,7 +51,7 @@ pub fn registration(req: &RegisterRequest, shape: &TaskShape) -> Result<(), Stat
 
 /// Checks every number of a chunk: lengths, finiteness, action bounds, and that an
 /// episode end is the last step of its segment. `num_envs` bounds `env_index`.
-pub fn chunk(c: &TransitionChunk, shape: &TaskShape, num_envs: usize) -> Result<(), Status> {
+pub fn chunk(c: &TransitionChunk, shape: &TaskSpec, num_envs: usize) -> Result<(), Status> {
     let bad = |msg: String| Err(Status::invalid_argument(msg));
     let (od, ad) = (shape.obs_dim, shape.action_dim);
     for (i, s) in c.segments.iter().enumerate() {
@@ -136,15 +120,11 @@ mod tests {
     use super::*;
     use iqrl_common::proto::EnvSegment;
 
-    fn shape() -> TaskShape {
-        TaskShape {
-            task: "cartpole-balance".into(),
-            obs_dim: 2,
-            action_dim: 1,
-            action_low: vec![-1.0],
-            action_high: vec![1.0],
-            action_repeat: 2,
-        }
+    /// cartpole-balance's name and bounds with a 2-number observation.
+    fn shape() -> TaskSpec {
+        let layout = vec![("position".to_string(), vec![2])];
+        TaskSpec::from_layout("cartpole-balance", layout, (vec![-1.0], vec![1.0]), Some(1000), 2)
+            .unwrap()
     }
 
     fn good() -> TransitionChunk {

@@ -4,7 +4,8 @@
 #![allow(dead_code)] // each test binary uses its own part
 
 use iqrl_common::config::Config;
-use iqrl_learner::agent::{replay_window, AgentDims};
+use iqrl_common::TaskSpec;
+use iqrl_learner::agent::replay_window;
 use iqrl_learner::replay::ReplayBuffer;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -28,13 +29,16 @@ pub fn small_cfg() -> Config {
     c
 }
 
-pub fn dims() -> AgentDims {
-    AgentDims {
-        obs_dim: 7,
-        action_dim: 3,
-        action_low: vec![-1.0, -2.0, 0.0],
-        action_high: vec![1.0, 2.0, 1.0],
-    }
+/// A made-up task: 7 observations, 3 actions with uneven bounds.
+pub fn dims() -> TaskSpec {
+    TaskSpec::from_layout(
+        "synthetic",
+        vec![("obs".into(), vec![7])],
+        (vec![-1.0, -2.0, 0.0], vec![1.0, 2.0, 1.0]),
+        Some(100),
+        2,
+    )
+    .unwrap()
 }
 
 /// A replay with a few synthetic episodes of 50 steps (some ending early by termination).
@@ -64,6 +68,16 @@ pub fn say(message: &str) {
     use std::io::Write;
     let test = std::thread::current().name().unwrap_or("test").to_string();
     let _ = writeln!(std::io::stderr().lock(), "{test}: {message}");
+}
+
+/// CUDA device 0, for a test that is run only where one is present (ignored by default,
+/// `--include-ignored` on a GPU machine): without one it fails instead of passing.
+pub fn cuda_device() -> tch::Device {
+    assert!(
+        tch::Cuda::is_available(),
+        "this test needs a CUDA device and libtorch sees none (tch::Cuda::is_available() is false)"
+    );
+    tch::Device::Cuda(0)
 }
 
 /// The small config on CUDA, or `None` after printing why a CUDA test does nothing.

@@ -13,7 +13,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use iqrl_actor::env::{env_seed, VecEnv};
+use iqrl_actor::env::VecEnv;
+use iqrl_common::env::env_seeds;
 
 /// Golden-ratio step of the action pattern (same constant as bench/env_plain.py).
 const GOLDEN: f64 = 0.618_033_988_749_894_9;
@@ -57,7 +58,7 @@ pub fn run(a: BenchEnvArgs) -> anyhow::Result<()> {
         "--envs, --steps, --rounds must be >= 1"
     );
     let task = iqrl_common::tasks::find(&a.task)?;
-    let seeds: Vec<u64> = (0..a.envs as u64).map(|i| env_seed(a.seed, 0, i)).collect();
+    let seeds = env_seeds(a.seed, 0, a.envs);
     let mut env = VecEnv::with_seeds(&task.name, &seeds, a.action_repeat)?;
     let spec = env.spec().clone();
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("bench/env_plain.py");

@@ -7,20 +7,17 @@
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use clap::Args;
 use iqrl_actor::client::{ClientOptions, Link};
-use iqrl_common::proto::{
-    EnvSegment, RegisterReply, RegisterRequest, Role, TransitionChunk, WeightsRequest,
-    PROTOCOL_VERSION,
-};
+use iqrl_common::proto::{EnvSegment, RegisterRequest, Role, TransitionChunk, WeightsRequest};
+use iqrl_common::TaskSpec;
 use iqrl_learner::rate_limit::RateLimiter;
 use iqrl_learner::replay::ReplayBuffer;
-use iqrl_learner::service::core::{Backend, Command, Core, CoreSettings, Published};
-use iqrl_learner::service::validate::TaskShape;
-use iqrl_learner::service::{LearnerService, Security};
+use iqrl_learner::service::backend::ReplayOnly;
+use iqrl_learner::service::{self, Security, Settings};
 
 /// Flags of this command.
 #[derive(Debug, Args)]
@@ -45,107 +42,53 @@ pub struct BenchIngestArgs {
     pub publish_every: u64,
 }
 
-/// Dims of the bench's task (dm_control specs; fixed here so no Python is needed).
-fn dims(task: &str) -> anyhow::Result<(usize, usize)> {
-    Ok(match task {
-        "dog-run" | "dog-walk" | "dog-trot" | "dog-stand" => (223, 38),
-        "walker-walk" | "walker-run" | "walker-stand" => (24, 6),
-        "cartpole-balance" | "cartpole-swingup" => (5, 1),
-        "humanoid-run" | "humanoid-walk" | "humanoid-stand" => (67, 21),
-        other => anyhow::bail!("bench ingest knows the sizes of dog-*, walker-*, humanoid-*, cartpole-balance|swingup, not {other}"),
-    })
-}
-
-/// Replay plus a record of when each weights version was made.
-struct Timed {
-    replay: ReplayBuffer,
-    weights: Vec<u8>,
-    made: Arc<Mutex<HashMap<u64, Instant>>>,
-    version: u64,
-}
-
-impl Backend for Timed {
-    fn replay(&mut self) -> &mut ReplayBuffer {
-        &mut self.replay
-    }
-    fn can_update(&self) -> bool {
-        true
-    }
-    fn update(&mut self, _want_stats: bool) -> iqrl_learner::Result<Option<Vec<(String, f64)>>> {
-        Ok(None)
-    }
-    fn acting_weights(&mut self) -> iqrl_learner::Result<Vec<u8>> {
-        self.version += 1;
-        self.made.lock().expect("ok").insert(self.version, Instant::now());
-        Ok(self.weights.clone())
-    }
-    fn noise_std(&self, _e: u64) -> f64 {
-        0.1
-    }
-    fn checkpoint(&mut self, _s: &str) -> iqrl_learner::Result<()> {
-        Ok(())
-    }
-}
-
 /// Runs the command.
 pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
-    let (od, ad) = dims(&a.task)?;
-    anyhow::ensure!(
-        a.chunk_steps > 0 && 500 % a.chunk_steps == 0,
-        "--chunk-steps must divide the 500-step synthetic episodes (e.g. 25, 50, 100)"
-    );
     let cfg = iqrl_common::Config::resolve(Some(&a.task), None, &[])?;
+    let spec = TaskSpec::of(&a.task, cfg.train.action_repeat)?;
+    let (od, ad) = (spec.obs_dim, spec.action_dim);
+    let episode = spec.episode_agent_steps().unwrap_or(500) as usize;
+    anyhow::ensure!(
+        a.chunk_steps > 0 && episode.is_multiple_of(a.chunk_steps),
+        "--chunk-steps must divide the {episode}-step episodes (e.g. 25, 50, 100)"
+    );
     let weights = {
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-        let low = vec![-1f32; ad];
-        let high = vec![1f32; ad];
-        let _p = iqrl_common::nets::ActingPolicy::new(&vs.root(), &cfg, od, ad, &low, &high);
+        let (low, high) = (&spec.action_low, &spec.action_high);
+        let _p = iqrl_common::nets::ActingPolicy::new(&vs.root(), &cfg, od, ad, low, high);
         iqrl_common::weights::encode(&vs, &["encoder", "actor"])?
     };
+    // When each weights version was made, for the broadcast latency.
     let made = Arc::new(Mutex::new(HashMap::new()));
-    let backend = Timed {
+    let on_publish = {
+        let (made, mut version) = (made.clone(), 0u64);
+        Box::new(move || {
+            version += 1;
+            made.lock().expect("ok").insert(version, Instant::now());
+        })
+    };
+    let backend = ReplayOnly {
         replay: ReplayBuffer::new(1_000_000, od, ad, 5),
         weights: weights.clone(),
-        made: made.clone(),
-        version: 0,
+        on_publish: Some(on_publish),
     };
-    let shape = TaskShape {
-        task: a.task.clone(),
-        obs_dim: od,
-        action_dim: ad,
-        action_low: vec![-1.0; ad],
-        action_high: vec![1.0; ad],
-        action_repeat: 2,
-    };
-    let settings = CoreSettings {
-        limiter: RateLimiter::new(1.0, 0, 1_000_000, 0),
-        action_repeat: 2,
-        env_step_budget: u64::MAX,
-        publish_every_updates: a.publish_every,
-        checkpoint_every_episodes: 0,
-        log_every_updates: 0,
-        register_template: RegisterReply {
-            config_toml: cfg.to_toml_string(),
-            protocol_version: PROTOCOL_VERSION,
-            ..Default::default()
-        },
-        status_path: None,
-    };
-    let (pub_tx, pub_rx) = tokio::sync::watch::channel(Published::default());
-    let (cmd_tx, cmd_rx) = mpsc::channel::<Command>();
-    let core = Core::new(backend, settings, None, pub_tx, None);
-    let core_thread = std::thread::spawn(move || core.run(cmd_rx));
-    let service = LearnerService::new(cmd_tx.clone(), pub_rx, shape, Arc::new(|_, _| {}));
+    // The task's settings without a run directory, with no budget and no checkpoints, and
+    // a limiter that never holds the actors back (the no-op updates only trigger weight
+    // publication).
+    let mut settings = Settings::from_config(&cfg, spec, None, Security::default());
+    let l = &mut settings.learner_loop;
+    l.limiter = RateLimiter::new(1.0, 0, 1_000_000, 0);
+    l.env_step_budget = u64::MAX;
+    l.publish_every_updates = a.publish_every;
+    l.checkpoint_every_episodes = 0;
+    l.log_every_updates = 0;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
     let url = format!("http://{}", listener.local_addr()?);
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = rt.spawn(async move {
-        iqrl_learner::service::serve(listener, service, &Security::default(), async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
+    let server = rt.spawn(service::run(listener, settings, backend, None, async {
+        let _ = stop_rx.await;
+    }));
 
     let opts = ClientOptions {
         url: url.clone(),
@@ -182,13 +125,14 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     for i in 0..a.actors {
         let (opts, stop, acked) = (opts.clone(), stop.clone(), acked.clone());
         let (task, envs, steps) = (a.task.clone(), a.envs, a.chunk_steps);
+        let action_repeat = cfg.train.action_repeat;
         actors.push(std::thread::spawn(move || -> anyhow::Result<u64> {
             let req = RegisterRequest {
-                protocol_version: PROTOCOL_VERSION,
+                protocol_version: iqrl_common::proto::PROTOCOL_VERSION,
                 task,
                 obs_dim: od as u32,
                 action_dim: ad as u32,
-                action_repeat: 2,
+                action_repeat,
                 role: Role::Train as i32,
                 num_envs: envs as u32,
                 ..Default::default()
@@ -196,12 +140,13 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
             let (link, _) = Link::start(opts, req, true)?;
             let mut t = 0usize;
             while !stop.load(Ordering::Relaxed) {
-                let segments =
-                    (0..envs).map(|e| synthetic_segment(e as u32, steps, t, od, ad, i)).collect();
+                let segments = (0..envs)
+                    .map(|e| synthetic_segment(e as u32, steps, t, episode, (od, ad), i))
+                    .collect();
                 link.push(TransitionChunk { segments, ..Default::default() })?;
                 acked[i].store(link.acked().1, Ordering::SeqCst);
-                // Episodes of 500 agent steps, as dm_control's at action repeat 2.
-                t = (t + steps) % 500;
+                // Episodes of the task's length (500 agent steps at action repeat 2).
+                t = (t + steps) % episode;
             }
             Ok(link.acked().1)
         }));
@@ -214,13 +159,11 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     let s1 = count();
     let dt = t0.elapsed().as_secs_f64();
     stop.store(true, Ordering::SeqCst);
-    let _ = cmd_tx.send(Command::Shutdown);
-    let _ = core_thread.join();
     let _ = stop_tx.send(());
     for h in actors {
         let _ = h.join();
     }
-    let _ = rt.block_on(server);
+    rt.block_on(server)??;
     let rate = (s1 - s0) as f64 / dt;
     let mut lat = latencies.lock().expect("ok").clone();
     lat.sort_by(f64::total_cmp);
@@ -239,12 +182,13 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `n` steps of env `env` from step `t` of an `episode`-step episode; sizes `(obs, act)`.
 fn synthetic_segment(
     env: u32,
     n: usize,
     t: usize,
-    od: usize,
-    ad: usize,
+    episode: usize,
+    (od, ad): (usize, usize),
     actor: usize,
 ) -> EnvSegment {
     let x = |k: usize| ((k * 31 + actor * 7) % 97) as f32 / 97.0;
@@ -255,6 +199,6 @@ fn synthetic_segment(
         rewards: (0..n).map(x).collect(),
         next_obs: (0..n * od).map(|k| x(k + t)).collect(),
         terminated: vec![false; n],
-        truncated: (0..n).map(|k| (t + k + 1).is_multiple_of(500)).collect(),
+        truncated: (0..n).map(|k| (t + k + 1).is_multiple_of(episode)).collect(),
     }
 }

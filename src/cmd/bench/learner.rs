@@ -18,7 +18,8 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 use iqrl_common::config::Config;
-use iqrl_learner::agent::{replay_window, Agent, AgentDims};
+use iqrl_common::TaskSpec;
+use iqrl_learner::agent::{replay_window, Agent};
 use iqrl_learner::replay::{DeviceReplay, ReplayBuffer};
 use rand::{Rng, SeedableRng};
 
@@ -52,24 +53,6 @@ pub struct BenchLearnerArgs {
     peer_script: String,
 }
 
-/// Observation and action sizes of the tasks benchmarked (REFERENCE.md section 4).
-fn sizes(task: &str) -> Option<(usize, usize)> {
-    let domain = task.split('-').next()?;
-    Some(match domain {
-        "walker" => (24, 6),
-        "dog" => (223, 38),
-        "humanoid" => (67, 21),
-        "cheetah" => (17, 6),
-        "quadruped" => (78, 12),
-        "cartpole" => (5, 1),
-        "hopper" => (15, 4),
-        "acrobot" => (6, 1),
-        "reacher" => (6, 2),
-        "fish" => (24, 5),
-        _ => return None,
-    })
-}
-
 /// Runs the command.
 pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
     let task = a.config.task.clone().unwrap_or_else(|| "walker-walk".into());
@@ -86,21 +69,13 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
             value: toml::Value::String(a.device.clone()),
         }];
         let cfg = flags.resolve(&extra)?;
-        let (obs, act) = sizes(&t).ok_or_else(|| {
-            anyhow::anyhow!("bench learner knows the sizes of walker, dog, humanoid, cheetah, quadruped, cartpole, hopper, acrobot, reacher, fish; not `{t}`")
-        })?;
-        bench_task(&a, &t, &cfg, obs, act)?;
+        bench_task(&a, &cfg, &TaskSpec::of(&t, cfg.train.action_repeat)?)?;
     }
     Ok(())
 }
 
-fn bench_task(
-    a: &BenchLearnerArgs,
-    task: &str,
-    cfg: &Config,
-    obs: usize,
-    act: usize,
-) -> anyhow::Result<()> {
+fn bench_task(a: &BenchLearnerArgs, cfg: &Config, spec: &TaskSpec) -> anyhow::Result<()> {
+    let (task, obs, act) = (&spec.task, spec.obs_dim, spec.action_dim);
     let e = &cfg.encoder;
     println!(
         "task {task}: obs {obs} act {act} latent {}x{} batch {} horizon {} n-step {} critics {} device {} cuda_graphs {} replay_sampling {:?}",
@@ -114,7 +89,7 @@ fn bench_task(
         cfg.system.cuda_graphs,
         cfg.system.replay_sampling,
     );
-    let mut ours = Ours::new(cfg, obs, act)?;
+    let mut ours = Ours::new(cfg, spec)?;
     let mut peer = match &a.peer {
         Some(python) => {
             Some(Peer::start(python, &a.peer_script, a, cfg, ours.agent.device(), obs, act)?)
@@ -216,15 +191,10 @@ impl Arrivals {
 }
 
 impl Ours {
-    fn new(cfg: &Config, obs: usize, act: usize) -> anyhow::Result<Self> {
-        let dims = AgentDims {
-            obs_dim: obs,
-            action_dim: act,
-            action_low: vec![-1.0; act],
-            action_high: vec![1.0; act],
-        };
-        let device = iqrl_learner::train::device_of(cfg)?;
-        let agent = Agent::new(cfg, &dims, device)?;
+    fn new(cfg: &Config, spec: &TaskSpec) -> anyhow::Result<Self> {
+        let (obs, act) = (spec.obs_dim, spec.action_dim);
+        let device = iqrl_learner::device::device_of(cfg)?;
+        let agent = Agent::new(cfg, spec, device)?;
         let mut replay =
             ReplayBuffer::new(cfg.td3.buffer_size.min(100_000), obs, act, replay_window(cfg));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);

@@ -1,4 +1,5 @@
-//! The actor process loop, train and eval roles, over a [`Link`] to the learner.
+//! The actor's rollout: the process loop of the train and eval roles, over a [`Link`]
+//! to the learner.
 //!
 //! **Train**: step K environments in lockstep; before learning has started (the random
 //! episodes, counted across all actors by the learner) act uniformly at random, after
@@ -9,7 +10,8 @@
 //!
 //! **Eval**: every `train.eval_every_episodes` training episodes (as the learner
 //! counts them) take the newest weights, run `train.eval_episodes` deterministic
-//! episodes on K environments and report the returns, tagged with the weights version
+//! episodes on K environments ([`iqrl_common::env::run_episodes`], as the synchronous
+//! trainer and `iqrl eval` do) and report the returns, tagged with the weights version
 //! and the env step it was made at; once the run is done, evaluate the final weights
 //! once more and stop.
 
@@ -22,11 +24,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use iqrl_common::proto::{EnvSegment, EvalReport, RegisterReply, TransitionChunk};
-use iqrl_common::Config;
+use iqrl_common::{Config, TaskSpec};
 use serde::Serialize;
 
 use crate::client::Link;
-use crate::error::Result;
+use crate::error::{ActorError, Result};
 
 /// What an actor did, printed as one JSON line on exit (tests read it).
 #[derive(Debug, Clone, Default, Serialize)]
@@ -51,9 +53,9 @@ pub struct Summary {
     pub reconnects: u64,
 }
 
-/// Settings of the loop.
+/// Settings of the train loop.
 #[derive(Debug, Clone)]
-pub struct WorkerOptions {
+pub struct RolloutOptions {
     /// Agent steps per env in one chunk.
     pub chunk_steps: usize,
     /// Stop after this many env steps of this actor (0: until the learner is done).
@@ -71,7 +73,7 @@ struct Policy {
 }
 
 impl Policy {
-    fn new(cfg: &Config, spec: &crate::env::EnvSpec) -> Self {
+    fn new(cfg: &Config, spec: &TaskSpec) -> Self {
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
         let net = iqrl_common::nets::ActingPolicy::new(
             &vs.root(),
@@ -109,7 +111,7 @@ fn empty_segments(k: usize) -> Vec<EnvSegment> {
 }
 
 #[cfg(feature = "python")]
-fn uniform(spec: &crate::env::EnvSpec, k: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
+fn uniform(spec: &TaskSpec, k: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
     (0..k)
         .flat_map(|_| {
             spec.action_low
@@ -127,7 +129,7 @@ pub fn train(
     link: &Link,
     reply: &RegisterReply,
     cfg: &Config,
-    opts: &WorkerOptions,
+    opts: &RolloutOptions,
     stop: &Arc<AtomicBool>,
 ) -> Result<Summary> {
     use rand::SeedableRng;
@@ -138,7 +140,7 @@ pub fn train(
     let od = spec.obs_dim;
     let mut policy = Policy::new(cfg, &spec);
     // Random actions get their own stream, derived like the env seeds.
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(crate::env::env_seed(
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(iqrl_common::env::env_seed(
         reply.run_seed,
         reply.actor_id,
         u32::MAX as u64,
@@ -245,21 +247,13 @@ pub fn eval(
         }
         let mut returns = Vec::with_capacity(want);
         while returns.len() < want && !stop.load(Ordering::SeqCst) {
-            let mut obs = env.reset()?;
-            let mut ret = vec![0f64; k];
-            let mut live = vec![true; k];
-            while live.iter().any(|&l| l) {
-                let a = policy.act(&obs, k, 0.0)?;
-                let b = env.step(&a)?;
-                for i in 0..k {
-                    if live[i] {
-                        ret[i] += b.reward[i] as f64;
-                        live[i] = !b.done(i);
-                    }
-                }
-                obs = b.obs;
-            }
-            returns.extend(ret.into_iter().take(want - returns.len()));
+            let round = iqrl_common::env::run_episodes(
+                &mut env,
+                |obs| Ok(policy.act(obs, k, 0.0)?),
+                |_| Ok(()),
+            )
+            .map_err(ActorError::Env)?;
+            returns.extend(round.into_iter().take(want - returns.len()));
         }
         if returns.len() < want {
             break;

@@ -1,7 +1,7 @@
-//! The learner thread: the one owner of the replay buffer and the agent. The gRPC
-//! handlers send it [`Command`]s over a channel and await the reply; it stores chunks
-//! (dropping resends by sequence number), runs updates as the [`RateLimiter`] allows,
-//! publishes weights and counters on a `watch` channel, and checkpoints.
+//! The learner loop: the thread that alone owns the replay buffer and the agent. The
+//! gRPC handlers send it [`Command`]s over a channel and await the reply; it stores
+//! chunks (dropping resends by sequence number), runs updates as the [`RateLimiter`]
+//! allows, publishes weights and counters on a `watch` channel, and checkpoints.
 //!
 //! tch work blocks, so this runs on its own OS thread, never on a tokio worker.
 //!
@@ -13,19 +13,19 @@
 //! learner restarted) the stream is closed: its further steps are dropped, and counted
 //! as `dropped_transitions`, until that env starts a new episode.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{HashMap, VecDeque};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use iqrl_common::proto::{Counters, RegisterReply, TransitionChunk};
-use serde::{Deserialize, Serialize};
-use tokio::sync::{oneshot, watch};
+use tokio::sync::watch;
 use tonic::Status;
 
+pub use super::state::{ActorRecord, Command, InsertReply, Published, ServiceState};
 use crate::rate_limit::{Counts, RateLimiter};
 
-/// The learning side the thread drives: replay buffer plus agent for real runs, a
-/// replay buffer alone for `iqrl bench ingest`.
+/// The learning side the loop drives: replay buffer plus agent for real runs, a
+/// replay buffer alone for `iqrl bench ingest` (see [`super::backend`]).
 pub trait Backend: Send + 'static {
     /// The replay buffer that ingested transitions go to.
     fn replay(&mut self) -> &mut crate::replay::ReplayBuffer;
@@ -43,99 +43,9 @@ pub trait Backend: Send + 'static {
     fn checkpoint(&mut self, service: &str) -> crate::Result<()>;
 }
 
-/// Everything of the service that a checkpoint must hold to resume.
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct ServiceState {
-    /// Env steps stored.
-    pub env_steps: u64,
-    /// Agent steps (transitions) stored.
-    pub agent_steps: u64,
-    /// Completed training episodes.
-    pub episodes: u64,
-    /// Updates done.
-    pub updates: u64,
-    /// Last published weights version.
-    pub weights_version: u64,
-    /// Env steps stored when that version was made.
-    pub version_env_step: u64,
-    /// Agent steps stored when learning started (the rate limiter counts from there).
-    #[serde(default)]
-    pub learning_start_steps: Option<u64>,
-    /// Transitions dropped because their stream had lost continuity.
-    pub dropped_transitions: u64,
-    /// Chunks received again after a reconnect and dropped as already stored.
-    pub duplicate_chunks: u64,
-    /// The next actor id to hand out.
-    pub next_actor_id: u64,
-    /// Per actor: the next sequence number to store, transitions stored, the newest
-    /// weights version its chunks were acted with.
-    pub actors: BTreeMap<u64, ActorRecord>,
-}
-
-/// What the learner remembers of one actor.
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct ActorRecord {
-    /// Train or eval.
-    pub eval: bool,
-    /// Environments it steps.
-    pub num_envs: u32,
-    /// Next sequence number to store.
-    pub next_seq: u64,
-    /// Transitions stored from it.
-    pub stored: u64,
-    /// Newest weights version it acted with.
-    pub acted_version: u64,
-}
-
-/// What the thread publishes: the newest weights and the counters.
-#[derive(Debug, Clone, Default)]
-pub struct Published {
-    /// Weights version (1 = the initial networks).
-    pub version: u64,
-    /// Safetensors of encoder and actor.
-    pub weights: bytes::Bytes,
-    /// Env steps stored when `version` was made.
-    pub version_env_step: u64,
-    /// The counters now.
-    pub counters: Counters,
-    /// The budget is spent and every owed update done: these are the final weights.
-    pub is_final: bool,
-}
-
-/// The answer to an insert: the acknowledged sequence number and counters, or `None`
-/// when the budget is spent and the chunk was not stored.
-pub type InsertReply = oneshot::Sender<Result<Option<(u64, Counters)>, Status>>;
-
-/// A request to the thread.
-#[derive(Debug)]
-pub enum Command {
-    /// Register a new actor or re-register a known one.
-    Register {
-        /// Train or eval role.
-        eval: bool,
-        /// Environments it steps.
-        num_envs: u32,
-        /// 0: new; otherwise the id it had.
-        actor_id: u64,
-        /// Its lowest unacknowledged sequence number.
-        next_seq: u64,
-        /// Answer.
-        reply: oneshot::Sender<Result<RegisterReply, Status>>,
-    },
-    /// Store a validated chunk (or drop it as a resend) and acknowledge.
-    Insert {
-        /// The chunk.
-        chunk: TransitionChunk,
-        /// Answer.
-        reply: InsertReply,
-    },
-    /// Write a checkpoint now and stop.
-    Shutdown,
-}
-
-/// Fixed settings of the thread.
+/// Fixed settings of the loop.
 #[derive(Debug, Clone)]
-pub struct CoreSettings {
+pub struct LoopSettings {
     /// Rate limiter.
     pub limiter: RateLimiter,
     /// Env steps per agent step.
@@ -157,10 +67,10 @@ pub struct CoreSettings {
 /// Called with `(env_step, stats)` every `log_every_updates` updates.
 pub type TrainLog = Box<dyn FnMut(u64, &[(String, f64)]) + Send>;
 
-/// The learner thread's state.
-pub struct Core<B: Backend> {
+/// The learner loop's state.
+pub struct LearnerLoop<B: Backend> {
     backend: B,
-    s: CoreSettings,
+    s: LoopSettings,
     st: ServiceState,
     /// Streams (actor id, env index) whose episode is open.
     open: HashMap<(u64, u32), bool>,
@@ -171,11 +81,11 @@ pub struct Core<B: Backend> {
     last_ckpt_episodes: u64,
 }
 
-impl<B: Backend> Core<B> {
-    /// A thread state from a backend and, when resuming, the saved service state.
+impl<B: Backend> LearnerLoop<B> {
+    /// A loop from a backend and, when resuming, the saved service state.
     pub fn new(
         backend: B,
-        s: CoreSettings,
+        s: LoopSettings,
         resumed: Option<ServiceState>,
         publish: watch::Sender<Published>,
         train_log: Option<TrainLog>,
@@ -234,10 +144,12 @@ impl<B: Backend> Core<B> {
         // The initial (or, resumed, the restored) networks, under a new version.
         self.publish_weights()?;
         loop {
-            // 1. Take every waiting command; inserts queue behind the limiter.
-            let owed = self.s.limiter.owed(&self.counts());
-            let wait = owed == 0 && (self.held.is_empty() || self.done());
-            let first = if wait {
+            // 1. Take every waiting command; inserts queue behind the limiter. Wait for
+            //    one when there is neither an update to do nor a chunk to store.
+            let c = self.counts();
+            let can_update = self.s.limiter.owed(&c) > 0 && self.backend.can_update();
+            let can_store = !self.held.is_empty() && (self.s.limiter.may_insert(&c) || self.done());
+            let first = if !can_update && !can_store {
                 match rx.recv_timeout(Duration::from_millis(200)) {
                     Ok(c) => Some(c),
                     Err(mpsc::RecvTimeoutError::Timeout) => None,
@@ -354,9 +266,7 @@ impl<B: Backend> Core<B> {
         let mut reply = self.s.register_template.clone();
         reply.actor_id = id;
         reply.next_seq = rec.next_seq;
-        reply.env_seeds = (0..num_envs as u64)
-            .map(|e| iqrl_actor::env::env_seed(reply.run_seed, id, e))
-            .collect();
+        reply.env_seeds = iqrl_common::env::env_seeds(reply.run_seed, id, num_envs as usize);
         tracing::info!(actor = id, eval, num_envs, next_seq = reply.next_seq, "actor registered");
         Ok(reply)
     }

@@ -1,176 +1,19 @@
-//! The gRPC client of the learner service, as an actor uses it: a [`Link`] runs on a
-//! small tokio runtime of its own beside the (blocking) environment loop and keeps
-//!
-//! - an **outbox** of transition chunks, each kept until the learner acknowledges its
-//!   sequence number; the environment loop blocks when `window` chunks are pending
-//!   (that is how the learner's rate limiter holds actors back);
-//! - the **ingest session**: register, stream every pending chunk, drop acknowledged
-//!   ones; on any transport failure it reconnects with capped exponential backoff,
-//!   re-registers with its actor id and lowest pending sequence number, and resends
-//!   what was not acknowledged (the learner drops what it already stored);
-//! - the **weights subscription**: the newest weights and counters, reconnecting too.
-//!
-//! Refusals that retrying cannot fix (INVALID_ARGUMENT, FAILED_PRECONDITION,
-//! UNAUTHENTICATED, PERMISSION_DENIED) stop the link and are reported by
-//! [`Link::failure`].
+//! [`Link`]: the live connection of one actor to the learner (see the module doc of
+//! [`crate::client`]).
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use iqrl_common::proto::learner_client::LearnerClient;
 use iqrl_common::proto::{
-    Counters, EvalReport, HelloReply, HelloRequest, RegisterReply, RegisterRequest,
-    TransitionChunk, WeightsRequest, MAX_MESSAGE_BYTES,
+    Counters, EvalReport, RegisterReply, RegisterRequest, TransitionChunk, WeightsRequest,
 };
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
-use tonic::{Code, Request, Status};
+use tonic::Status;
 
+use super::retry::{is_permanent, retry, status_text, Backoff};
+use super::{connect, Client, ClientOptions};
 use crate::error::{ActorError, Result};
-
-/// Where the learner is and how to talk to it.
-#[derive(Debug, Clone)]
-pub struct ClientOptions {
-    /// `http://127.0.0.1:50051`, or `https://...` with TLS.
-    pub url: String,
-    /// Bearer token sent with every RPC.
-    pub token: Option<String>,
-    /// PEM of the CA that signed the learner's certificate: use TLS.
-    pub tls_ca: Option<Vec<u8>>,
-    /// Name the learner's certificate is for (default: the URL's host).
-    pub tls_domain: Option<String>,
-    /// Give up when no connection succeeds for this long.
-    pub give_up_after: Duration,
-    /// Chunks that may wait unacknowledged before the environment loop blocks.
-    pub window: usize,
-    /// Fault injection for tests: tear the ingest session down after every this many
-    /// acks read and resend all unacknowledged ones, ignoring what the learner says
-    /// it has stored (so the learner's duplicate dropping is exercised).
-    pub chaos_reconnect_every: Option<u64>,
-    /// Set by a signal handler: blocking calls return instead of waiting on.
-    pub interrupt: Arc<AtomicBool>,
-}
-
-/// Adds the bearer token to every request.
-#[derive(Clone)]
-pub struct AddToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
-
-impl tonic::service::Interceptor for AddToken {
-    fn call(&mut self, mut req: Request<()>) -> std::result::Result<Request<()>, Status> {
-        if let Some(v) = &self.0 {
-            req.metadata_mut().insert("authorization", v.clone());
-        }
-        Ok(req)
-    }
-}
-
-/// The generated client with the token interceptor.
-pub type Client = LearnerClient<InterceptedService<Channel, AddToken>>;
-
-/// Opens one connection (no retry).
-pub async fn connect(o: &ClientOptions) -> Result<Client> {
-    let net = |e: tonic::transport::Error| ActorError::Net(format!("{}: {e:?}", o.url));
-    let mut ep = Endpoint::from_shared(o.url.clone())
-        .map_err(|e| ActorError::Net(format!("learner URL `{}`: {e}", o.url)))?
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(20));
-    if let Some(ca) = &o.tls_ca {
-        let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
-        if let Some(d) = &o.tls_domain {
-            tls = tls.domain_name(d.clone());
-        }
-        ep = ep.tls_config(tls).map_err(net)?;
-    }
-    let channel = ep.connect().await.map_err(net)?;
-    let token = match &o.token {
-        Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| {
-            ActorError::Net("the token has characters not allowed in a header".into())
-        })?),
-        None => None,
-    };
-    Ok(LearnerClient::with_interceptor(channel, AddToken(token))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES))
-}
-
-/// Asks the learner what it trains (retrying with backoff until `give_up_after`).
-pub fn hello(o: &ClientOptions) -> Result<HelloReply> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| ActorError::Net(format!("tokio runtime: {e}")))?;
-    rt.block_on(async {
-        let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
-        let start = Instant::now();
-        loop {
-            let err = match connect(o).await {
-                Ok(mut c) => match c.hello(HelloRequest {}).await {
-                    Ok(r) => return Ok(r.into_inner()),
-                    Err(s) if is_permanent(&s) => return Err(ActorError::Net(status_text(&s))),
-                    Err(s) => status_text(&s),
-                },
-                Err(e) => e.to_string(),
-            };
-            if start.elapsed() > o.give_up_after {
-                return Err(ActorError::Net(format!(
-                    "no learner at {} for {:?}: {err}",
-                    o.url, o.give_up_after
-                )));
-            }
-            let d = backoff.delay();
-            tracing::info!(error = %err, retry_in_ms = d.as_millis() as u64, "learner not reachable");
-            tokio::time::sleep(d).await;
-        }
-    })
-}
-
-/// Capped exponential backoff: 100 ms, 200 ms, ... up to `max`, with jitter.
-#[derive(Debug, Clone)]
-pub struct Backoff {
-    next: Duration,
-    initial: Duration,
-    max: Duration,
-}
-
-impl Backoff {
-    /// Starts at `initial`, doubles, never above `max`.
-    pub fn new(initial: Duration, max: Duration) -> Self {
-        Self { next: initial, initial, max }
-    }
-
-    /// The delay before the next attempt (and doubles the one after).
-    pub fn delay(&mut self) -> Duration {
-        let d = self.next;
-        self.next = (self.next * 2).min(self.max);
-        // Up to 25% jitter so actors that lost the learner together do not return in step.
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|t| t.subsec_nanos())
-            .unwrap_or(0);
-        d + d.mul_f64((nanos % 1000) as f64 / 4000.0)
-    }
-
-    /// After a success.
-    pub fn reset(&mut self) {
-        self.next = self.initial;
-    }
-}
-
-/// Whether retrying cannot help.
-pub fn is_permanent(s: &Status) -> bool {
-    matches!(
-        s.code(),
-        Code::InvalidArgument
-            | Code::FailedPrecondition
-            | Code::Unauthenticated
-            | Code::PermissionDenied
-            | Code::Unimplemented
-    )
-}
 
 /// The newest weights the link has received.
 #[derive(Debug, Clone)]
@@ -204,6 +47,8 @@ struct Shared {
     failure: Mutex<Option<String>>,
     stop: AtomicBool,
     reconnects: std::sync::atomic::AtomicU64,
+    /// Chunks that may wait unacknowledged (starts as `opts.window`).
+    window: AtomicUsize,
 }
 
 /// A live connection to the learner; see the module doc.
@@ -231,6 +76,7 @@ impl Link {
             .build()
             .map_err(|e| ActorError::Net(format!("tokio runtime: {e}")))?;
         let shared = Arc::new(Shared {
+            window: AtomicUsize::new(opts.window),
             opts,
             request: Mutex::new(request),
             outbox: Mutex::new(Outbox::default()),
@@ -259,7 +105,7 @@ impl Link {
     /// window is full. Returns the sequence number given.
     pub fn push(&self, mut chunk: TransitionChunk) -> Result<u64> {
         let mut ob = self.shared.outbox.lock().expect("not poisoned");
-        while ob.pending.len() >= self.shared.opts.window.max(1) {
+        while ob.pending.len() >= self.shared.window.load(Ordering::Relaxed).max(1) {
             self.check()?;
             if self.counters().done || self.shared.opts.interrupt.load(Ordering::SeqCst) {
                 return Ok(ob.next_seq);
@@ -292,6 +138,13 @@ impl Link {
             ob = self.shared.room.wait_timeout(ob, Duration::from_millis(100)).expect("ok").0;
         }
         Ok(ob.pending.is_empty())
+    }
+
+    /// Sets how many chunks may wait unacknowledged (the learner's
+    /// `distributed.window`, known only once registered).
+    pub fn set_window(&self, window: usize) {
+        self.shared.window.store(window, Ordering::Relaxed);
+        self.shared.room.notify_all();
     }
 
     /// The failure that stopped the link, as an error.
@@ -334,28 +187,25 @@ impl Link {
         self.shared.reconnects.load(Ordering::Relaxed)
     }
 
-    /// Sends an evaluation report (retrying on transport errors).
+    /// Sends an evaluation report (retrying on transport errors, re-registering before
+    /// each new attempt).
     pub fn report_eval(&self, report: EvalReport) -> Result<()> {
-        let mut client = self.client.clone();
         let shared = self.shared.clone();
+        let mut client = Some(self.client.clone());
         self.rt.as_ref().expect("running").block_on(async move {
-            let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
-            let start = Instant::now();
-            loop {
-                match client.report_eval(report.clone()).await {
-                    Ok(_) => return Ok(()),
-                    Err(s) if is_permanent(&s) => return Err(ActorError::Net(status_text(&s))),
-                    Err(s) if start.elapsed() > shared.opts.give_up_after => {
-                        return Err(ActorError::Net(status_text(&s)))
-                    }
-                    Err(_) => {
-                        tokio::time::sleep(backoff.delay()).await;
-                        if let Ok((c, _)) = register_with_retry(&shared).await {
-                            client = c;
-                        }
-                    }
+            let o = &shared.opts;
+            retry(&o.url, o.give_up_after, &shared.stop, || {
+                let (shared, report, first) = (shared.clone(), report.clone(), client.take());
+                async move {
+                    let mut c = match first {
+                        Some(c) => c,
+                        None => register_once(&shared).await?.0,
+                    };
+                    c.report_eval(report).await?;
+                    Ok(())
                 }
-            }
+            })
+            .await
         })
     }
 }
@@ -370,10 +220,6 @@ impl Drop for Link {
     }
 }
 
-fn status_text(s: &Status) -> String {
-    format!("the learner refused: {:?}: {}", s.code(), s.message())
-}
-
 fn fail(shared: &Shared, why: String) {
     tracing::error!(error = %why, "link to the learner stopped");
     *shared.failure.lock().expect("not poisoned") = Some(why);
@@ -381,44 +227,31 @@ fn fail(shared: &Shared, why: String) {
     shared.room.notify_all();
 }
 
+/// One connection and registration, stating the lowest pending sequence number.
+async fn register_once(
+    shared: &Shared,
+) -> std::result::Result<(Client, RegisterReply), super::retry::Failure> {
+    let req = {
+        let mut r = shared.request.lock().expect("not poisoned").clone();
+        let ob = shared.outbox.lock().expect("not poisoned");
+        r.next_seq = ob.pending.front().map_or(ob.next_seq, |c| c.seq);
+        r
+    };
+    let mut c = connect(&shared.opts).await?;
+    let reply = c.register(req).await?.into_inner();
+    Ok((c, reply))
+}
+
 /// Connects and registers, with backoff, until it works or `give_up_after` passes.
 async fn register_with_retry(shared: &Shared) -> Result<(Client, RegisterReply)> {
-    let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
-    let start = Instant::now();
-    loop {
-        let req = {
-            let mut r = shared.request.lock().expect("not poisoned").clone();
-            let ob = shared.outbox.lock().expect("not poisoned");
-            r.next_seq = ob.pending.front().map_or(ob.next_seq, |c| c.seq);
-            r
-        };
-        let err = match connect(&shared.opts).await {
-            Ok(mut c) => match c.register(req).await {
-                Ok(reply) => return Ok((c, reply.into_inner())),
-                Err(s) if is_permanent(&s) => return Err(ActorError::Net(status_text(&s))),
-                Err(s) => status_text(&s),
-            },
-            Err(e) => e.to_string(),
-        };
-        if start.elapsed() > shared.opts.give_up_after {
-            return Err(ActorError::Net(format!(
-                "no learner at {} for {:?}: {err}",
-                shared.opts.url, shared.opts.give_up_after
-            )));
-        }
-        if shared.stop.load(Ordering::SeqCst) {
-            return Err(ActorError::Net("stopped".into()));
-        }
-        let d = backoff.delay();
-        tracing::info!(error = %err, retry_in_ms = d.as_millis() as u64, "learner not reachable");
-        tokio::time::sleep(d).await;
-    }
+    let o = &shared.opts;
+    retry(&o.url, o.give_up_after, &shared.stop, || register_once(shared)).await
 }
 
 /// Streams pending chunks and takes acks, reconnecting as needed.
 async fn ingest_loop(shared: Arc<Shared>, first: Client) {
     let mut client = Some(first);
-    let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
+    let mut backoff = Backoff::to_learner();
     let mut first_session = true;
     while !shared.stop.load(Ordering::SeqCst) {
         let mut c = match client.take() {
@@ -462,7 +295,9 @@ async fn ingest_loop(shared: Arc<Shared>, first: Client) {
                 tokio::time::sleep(d).await;
             }
         }
-        if backoff.next > Duration::from_secs(1) && shared.opts.chaos_reconnect_every.is_some() {
+        if backoff.next_base() > Duration::from_secs(1)
+            && shared.opts.chaos_reconnect_every.is_some()
+        {
             backoff.reset();
         }
     }
@@ -545,7 +380,7 @@ async fn session(shared: &Arc<Shared>, client: &mut Client) -> std::result::Resu
 /// Keeps the newest weights and counters, resubscribing after failures.
 async fn weights_loop(shared: Arc<Shared>, first: Client) {
     let mut client = first;
-    let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
+    let mut backoff = Backoff::to_learner();
     while !shared.stop.load(Ordering::SeqCst) {
         let actor_id = shared.request.lock().expect("not poisoned").actor_id;
         let r = async {
@@ -584,22 +419,5 @@ async fn weights_loop(shared: Arc<Shared>, first: Client) {
             Ok((c, _)) => client = c,
             Err(e) => return fail(&shared, e.to_string()),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn backoff_doubles_and_caps() {
-        let mut b = Backoff::new(Duration::from_millis(100), Duration::from_secs(1));
-        let ds: Vec<Duration> = (0..6).map(|_| b.delay()).collect();
-        for (d, base) in ds.iter().zip([100u64, 200, 400, 800, 1000, 1000]) {
-            let base = Duration::from_millis(base);
-            assert!(*d >= base && *d <= base.mul_f64(1.25), "{d:?} vs {base:?}");
-        }
-        b.reset();
-        assert!(b.delay() < Duration::from_millis(130));
     }
 }

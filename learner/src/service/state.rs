@@ -1,0 +1,100 @@
+//! What the learner loop keeps and exchanges: its counters ([`ServiceState`], saved in
+//! every checkpoint), what it publishes to the handlers ([`Published`]), and the
+//! requests they send it ([`Command`]).
+
+use std::collections::BTreeMap;
+
+use iqrl_common::proto::{Counters, RegisterReply, TransitionChunk};
+use serde::{Deserialize, Serialize};
+use tokio::sync::oneshot;
+use tonic::Status;
+
+/// Everything of the service that a checkpoint must hold to resume.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct ServiceState {
+    /// Env steps stored.
+    pub env_steps: u64,
+    /// Agent steps (transitions) stored.
+    pub agent_steps: u64,
+    /// Completed training episodes.
+    pub episodes: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Last published weights version.
+    pub weights_version: u64,
+    /// Env steps stored when that version was made.
+    pub version_env_step: u64,
+    /// Agent steps stored when learning started (the rate limiter counts from there).
+    #[serde(default)]
+    pub learning_start_steps: Option<u64>,
+    /// Transitions dropped because their stream had lost continuity.
+    pub dropped_transitions: u64,
+    /// Chunks received again after a reconnect and dropped as already stored.
+    pub duplicate_chunks: u64,
+    /// The next actor id to hand out.
+    pub next_actor_id: u64,
+    /// Per actor: the next sequence number to store, transitions stored, the newest
+    /// weights version its chunks were acted with.
+    pub actors: BTreeMap<u64, ActorRecord>,
+}
+
+/// What the learner remembers of one actor.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct ActorRecord {
+    /// Train or eval.
+    pub eval: bool,
+    /// Environments it steps.
+    pub num_envs: u32,
+    /// Next sequence number to store.
+    pub next_seq: u64,
+    /// Transitions stored from it.
+    pub stored: u64,
+    /// Newest weights version it acted with.
+    pub acted_version: u64,
+}
+
+/// What the thread publishes: the newest weights and the counters.
+#[derive(Debug, Clone, Default)]
+pub struct Published {
+    /// Weights version (1 = the initial networks).
+    pub version: u64,
+    /// Safetensors of encoder and actor.
+    pub weights: bytes::Bytes,
+    /// Env steps stored when `version` was made.
+    pub version_env_step: u64,
+    /// The counters now.
+    pub counters: Counters,
+    /// The budget is spent and every owed update done: these are the final weights.
+    pub is_final: bool,
+}
+
+/// The answer to an insert: the acknowledged sequence number and counters, or `None`
+/// when the budget is spent and the chunk was not stored.
+pub type InsertReply = oneshot::Sender<Result<Option<(u64, Counters)>, Status>>;
+
+/// A request to the thread.
+#[derive(Debug)]
+pub enum Command {
+    /// Register a new actor or re-register a known one.
+    Register {
+        /// Train or eval role.
+        eval: bool,
+        /// Environments it steps.
+        num_envs: u32,
+        /// 0: new; otherwise the id it had.
+        actor_id: u64,
+        /// Its lowest unacknowledged sequence number.
+        next_seq: u64,
+        /// Answer.
+        reply: oneshot::Sender<Result<RegisterReply, Status>>,
+    },
+    /// Store a validated chunk (or drop it as a resend) and acknowledge.
+    Insert {
+        /// The chunk.
+        chunk: TransitionChunk,
+        /// Answer.
+        reply: InsertReply,
+    },
+    /// Write a checkpoint now and stop.
+    Shutdown,
+}

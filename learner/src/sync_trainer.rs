@@ -1,0 +1,317 @@
+//! The synchronous trainer: the paper's Algorithm 1 in one process, the reference that
+//! the distributed mode must match.
+//!
+//! Per training episode (K = `system.envs_per_actor` environments in lockstep; the
+//! paper's setting is K = 1):
+//! 1. collect one episode from each environment into the replay, with uniform random
+//!    actions for the first `train.random_episodes` episodes and afterwards the actor
+//!    with Gaussian noise of std `schedule x action scale` ([`crate::schedule`]);
+//! 2. every `train.eval_every_episodes` episodes: evaluate `train.eval_episodes`
+//!    deterministic episodes (run in lockstep) and the latent diagnostics on a replay
+//!    batch, one row of `eval.csv` (the row at the end of the random episodes is the
+//!    "start of training" row, before any update);
+//! 3. once the random episodes are done: `agent steps x K x train.utd` updates;
+//! 4. every `train.checkpoint_every_episodes` episodes: a checkpoint.
+//!
+//! After the last episode: a final evaluation (unless step 2 just did one) and a
+//! checkpoint. On CPU the same seed gives the same `eval.csv`.
+//!
+//! The trainer is generic over [`BatchEnv`]: the binary hands it dm_control
+//! (`iqrl_actor::env::VecEnv`), K training environments of actor 0 and one evaluation
+//! environment per evaluation episode, seeded `env_seed(seed, EVAL_ACTOR_ID, i)`.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::Tensor;
+
+use iqrl_common::config::Config;
+use iqrl_common::env::{mean_std, run_episodes, BatchEnv};
+use iqrl_common::rundir::RunDir;
+
+use crate::agent::{replay_window, Agent, UpdateStats};
+use crate::diagnostics::{latent_diagnostics, LatentDiagnostics};
+use crate::error::{LearnerError, Result};
+use crate::metrics::{Progress, RunLogger};
+use crate::replay::ReplayBuffer;
+use crate::schedule::exploration_std;
+
+/// Observations used for the latent diagnostics at each evaluation.
+pub const DIAGNOSTIC_BATCH: usize = 1024;
+
+/// One evaluation: returns and diagnostics.
+#[derive(Debug, Clone)]
+pub struct EvalRow {
+    /// Environment steps of training collected so far.
+    pub env_step: u64,
+    /// Training episodes completed.
+    pub episode: u64,
+    /// Mean undiscounted return of the deterministic episodes.
+    pub return_mean: f64,
+    /// Population std of the returns.
+    pub return_std: f64,
+    /// Latent diagnostics on a replay batch (`None` before the replay holds a window).
+    pub diagnostics: Option<LatentDiagnostics>,
+}
+
+/// Samples up to `n` observations from `replay` and computes their latent diagnostics.
+pub fn diagnose(
+    agent: &Agent,
+    replay: &ReplayBuffer,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<LatentDiagnostics>> {
+    if replay.sampleable() == 0 {
+        return Ok(None);
+    }
+    let host = replay.sample(n, 1.min(replay.window()), agent.config().td3.gamma, rng)?;
+    let od = replay.obs_dim();
+    let l1 = host.window + 1;
+    let first: Vec<f32> =
+        (0..n).flat_map(|b| host.obs[b * l1 * od..(b * l1 + 1) * od].iter().copied()).collect();
+    let z = agent.encode(&Tensor::from_slice(&first).view([n as i64, od as i64]));
+    Ok(Some(latent_diagnostics(&z, agent.encoder().fsq.as_ref())))
+}
+
+/// Algorithm 1 in one process; see the module docs.
+pub struct SyncTrainer<E: BatchEnv> {
+    cfg: Config,
+    run: RunDir,
+    logger: RunLogger,
+    agent: Agent,
+    replay: ReplayBuffer,
+    env: E,
+    eval_env: E,
+    rng: ChaCha8Rng,
+    env_step: u64,
+    episode: u64,
+    last_stats: Option<UpdateStats>,
+    evals: Vec<EvalRow>,
+    started: Instant,
+    /// The live progress line (a log line every 30 s when stderr is no terminal).
+    progress: Progress,
+}
+
+impl<E: BatchEnv> SyncTrainer<E> {
+    /// Builds agent and replay for `cfg`, writing into `run`; `env` are the K training
+    /// environments, `eval_env` the evaluation ones (one per evaluation episode).
+    pub fn new(cfg: Config, run: RunDir, env: E, eval_env: E) -> Result<Self> {
+        if cfg.system.torch_threads > 0 {
+            tch::set_num_threads(cfg.system.torch_threads);
+        }
+        let spec = env.spec().clone();
+        if spec.task != iqrl_common::tasks::find(&cfg.train.task)?.name {
+            return Err(LearnerError::Env(
+                format!("the environments run {}, the config trains {}", spec.task, cfg.train.task)
+                    .into(),
+            ));
+        }
+        let agent = Agent::new(&cfg, &spec, crate::device::device_of(&cfg)?)?;
+        let replay = ReplayBuffer::new(
+            cfg.td3.buffer_size,
+            spec.obs_dim,
+            spec.action_dim,
+            replay_window(&cfg),
+        );
+        let logger = RunLogger::new(&run)?;
+        let t = &cfg.train;
+        let progress = Progress::new(t.env_steps);
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7),
+            cfg,
+            run,
+            logger,
+            agent,
+            replay,
+            env,
+            eval_env,
+            env_step: 0,
+            episode: 0,
+            last_stats: None,
+            evals: Vec::new(),
+            started: Instant::now(),
+            progress,
+        })
+    }
+
+    /// The run directory.
+    pub fn run_dir(&self) -> &RunDir {
+        &self.run
+    }
+
+    /// The agent.
+    pub fn agent(&self) -> &Agent {
+        &self.agent
+    }
+
+    /// Evaluations so far.
+    pub fn evals(&self) -> &[EvalRow] {
+        &self.evals
+    }
+
+    /// Trains until `train.env_steps`; returns every evaluation.
+    pub fn run(&mut self) -> Result<Vec<EvalRow>> {
+        let t = self.cfg.train.clone();
+        let mut evaluated_now = false;
+        while self.env_step < t.env_steps {
+            let agent_steps = self.collect_episode()?;
+            evaluated_now = false;
+            if self.episode.is_multiple_of(t.eval_every_episodes as u64) {
+                self.evaluate()?;
+                evaluated_now = true;
+            }
+            if self.episode >= t.random_episodes as u64 {
+                let k = self.env.num_envs() as f64;
+                let n = (agent_steps as f64 * k * t.utd).round() as u64;
+                for _ in 0..n {
+                    let stats = self.agent.update(&mut self.replay)?;
+                    if stats.updates % self.cfg.system.log_every_updates.max(1) == 0 {
+                        self.log_train(&stats)?;
+                    }
+                    self.last_stats = Some(stats);
+                    self.progress.update(self.env_step, self.agent.updates());
+                }
+                if n > 0 {
+                    evaluated_now = false;
+                }
+            }
+            self.progress.update(self.env_step, self.agent.updates());
+            let every = t.checkpoint_every_episodes as u64;
+            if every > 0 && self.episode.is_multiple_of(every) {
+                self.checkpoint()?;
+            }
+        }
+        if !evaluated_now {
+            self.evaluate()?;
+        }
+        self.checkpoint()?;
+        self.progress.finish();
+        Ok(self.evals.clone())
+    }
+
+    fn explore_std(&self) -> Option<f64> {
+        let r = self.cfg.train.random_episodes as u64;
+        (self.episode >= r).then(|| exploration_std(&self.cfg.explore, self.episode - r))
+    }
+
+    /// One episode from every training environment; returns its agent steps.
+    fn collect_episode(&mut self) -> Result<usize> {
+        let spec = self.env.spec().clone();
+        let (k, od, ad) = (self.env.num_envs(), spec.obs_dim, spec.action_dim);
+        let std = self.explore_std();
+        let mut obs = self.env.reset().map_err(LearnerError::Env)?;
+        for i in 0..k {
+            self.replay.begin_episode(i as u64, &obs[i * od..(i + 1) * od])?;
+        }
+        let mut steps = 0usize;
+        loop {
+            let actions: Vec<f32> = match std {
+                None => (0..k * ad)
+                    .map(|j| {
+                        let (lo, hi) = (spec.action_low[j % ad], spec.action_high[j % ad]);
+                        self.rng.random_range(lo..=hi)
+                    })
+                    .collect(),
+                Some(s) => self.agent.act(&obs, s),
+            };
+            let sb = self.env.step(&actions).map_err(LearnerError::Env)?;
+            for i in 0..k {
+                self.replay.push(
+                    i as u64,
+                    &actions[i * ad..(i + 1) * ad],
+                    sb.reward[i],
+                    &sb.obs[i * od..(i + 1) * od],
+                    sb.terminated[i],
+                    sb.truncated[i],
+                )?;
+            }
+            steps += 1;
+            self.env_step += (k as u64) * spec.action_repeat as u64;
+            let done = (0..k).filter(|&i| sb.done(i)).count();
+            if done == k {
+                break;
+            }
+            if done > 0 {
+                return Err(LearnerError::Replay(format!(
+                    "{}: environments ended at different steps; the synchronous trainer \
+                     needs episodes of one length (all dm_control tasks have 1000 steps)",
+                    spec.task
+                )));
+            }
+            obs = sb.obs;
+        }
+        self.episode += k as u64;
+        Ok(steps)
+    }
+
+    /// Runs the deterministic evaluation episodes in lockstep and logs one row.
+    fn evaluate(&mut self) -> Result<()> {
+        let agent = &self.agent;
+        let returns = run_episodes(&mut self.eval_env, |obs| Ok(agent.act(obs, 0.0)), |_| Ok(()))
+            .map_err(LearnerError::Env)?;
+        let k = returns.len();
+        let (mean, std) = mean_std(&returns);
+        let diagnostics = diagnose(&self.agent, &self.replay, DIAGNOSTIC_BATCH, &mut self.rng)?;
+        let row = EvalRow {
+            env_step: self.env_step,
+            episode: self.episode,
+            return_mean: mean,
+            return_std: std,
+            diagnostics,
+        };
+        let mut cols: Vec<(String, f64)> = vec![
+            ("episode".into(), row.episode as f64),
+            ("return_mean".into(), mean),
+            ("return_std".into(), std),
+            ("return_min".into(), returns.iter().cloned().fold(f64::INFINITY, f64::min)),
+            ("return_max".into(), returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max)),
+            ("episodes".into(), k as f64),
+            ("updates".into(), self.agent.updates() as f64),
+        ];
+        let diag = row.diagnostics.clone().unwrap_or(LatentDiagnostics {
+            rank: [0; 3],
+            full_rank: 0,
+            condition_number: f64::NAN,
+            active_codebook_pct: None,
+        });
+        cols.extend(diag.columns());
+        let stats: Vec<(&str, f64)> = match &self.last_stats {
+            Some(s) => s.values(),
+            None => UpdateStats::nan_values(),
+        };
+        cols.extend(stats.into_iter().map(|(n, v)| (n.to_string(), v)));
+        let refs: Vec<(&str, f64)> = cols.iter().map(|(n, v)| (n.as_str(), *v)).collect();
+        self.logger.eval(self.env_step, &refs)?;
+        self.progress.set_eval_return(mean);
+        tracing::info!(
+            env_step = row.env_step,
+            episode = row.episode,
+            return_mean = mean,
+            return_std = std,
+            rank_pct_1e_3 = row.diagnostics.as_ref().map(|d| d.rank_pct(2)),
+            updates = self.agent.updates(),
+            wall_s = self.started.elapsed().as_secs_f64(),
+            "eval"
+        );
+        self.evals.push(row);
+        Ok(())
+    }
+
+    fn log_train(&self, stats: &UpdateStats) -> Result<()> {
+        let mut cols: Vec<(&str, f64)> = vec![("update", stats.updates as f64)];
+        cols.extend(stats.values());
+        cols.push(("explore_std", self.explore_std().unwrap_or(1.0)));
+        cols.push(("replay_size", self.replay.len() as f64));
+        cols.push(("wall_s", self.started.elapsed().as_secs_f64()));
+        self.logger.train(self.env_step, &cols)
+    }
+
+    fn checkpoint(&mut self) -> Result<()> {
+        let extra = serde_json::json!({ "env_step": self.env_step, "episode": self.episode });
+        let path =
+            crate::checkpoint::save(&self.run.checkpoints_dir(), &mut self.agent, &extra, None)?;
+        tracing::debug!(path = %path.display(), "checkpoint");
+        Ok(())
+    }
+}

@@ -1,0 +1,355 @@
+//! The learner loop in process: [`iqrl_learner::service::run`] on a loopback port with a
+//! fake learning backend (a real replay buffer; updates that the test allows one by one,
+//! counted instead of computed), driven by the generated gRPC client. Each test takes
+//! well under a second: duplicate and out-of-order chunks, lost continuity after a
+//! resume, role refusals, the end of the budget, and the rate limiter holding an
+//! actor's acks and releasing them.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use iqrl_common::proto::learner_client::LearnerClient;
+use iqrl_common::proto::{
+    Ack, EnvSegment, RegisterReply, RegisterRequest, Role, TransitionChunk, WeightsRequest,
+    PROTOCOL_VERSION,
+};
+use iqrl_common::{Config, TaskSpec};
+use iqrl_learner::rate_limit::RateLimiter;
+use iqrl_learner::replay::ReplayBuffer;
+use iqrl_learner::service::learner_loop::Backend;
+use iqrl_learner::service::state::{ActorRecord, ServiceState};
+use iqrl_learner::service::{self, Security, Settings};
+use tokio::sync::{mpsc, oneshot};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Code, Status, Streaming};
+
+const TASK: &str = "cartpole-balance";
+/// cartpole's observation and action sizes.
+const OBS: usize = 5;
+
+/// What the fake backend lets the test see and steer.
+#[derive(Default)]
+struct Probe {
+    /// Updates the loop may do in all (the test raises it to let updates happen).
+    allowed: AtomicU64,
+    /// Updates done.
+    updates: AtomicU64,
+    /// Checkpoints written, and the service state of the last one.
+    checkpoints: AtomicU64,
+    last_checkpoint: Mutex<String>,
+}
+
+/// A real replay buffer with counted updates.
+struct Fake {
+    replay: ReplayBuffer,
+    probe: Arc<Probe>,
+}
+
+impl Backend for Fake {
+    fn replay(&mut self) -> &mut ReplayBuffer {
+        &mut self.replay
+    }
+    fn can_update(&self) -> bool {
+        self.probe.updates.load(Ordering::SeqCst) < self.probe.allowed.load(Ordering::SeqCst)
+    }
+    fn update(&mut self, _want_stats: bool) -> iqrl_learner::Result<Option<Vec<(String, f64)>>> {
+        self.probe.updates.fetch_add(1, Ordering::SeqCst);
+        Ok(None)
+    }
+    fn acting_weights(&mut self) -> iqrl_learner::Result<Vec<u8>> {
+        Ok(vec![7; 16])
+    }
+    fn noise_std(&self, _episodes: u64) -> f64 {
+        0.3
+    }
+    fn checkpoint(&mut self, service: &str) -> iqrl_learner::Result<()> {
+        self.probe.checkpoints.fetch_add(1, Ordering::SeqCst);
+        *self.probe.last_checkpoint.lock().unwrap() = service.to_string();
+        Ok(())
+    }
+}
+
+/// The limits a test runs under.
+struct Limits {
+    /// Env-step budget.
+    budget: u64,
+    /// Random episodes before learning, and the first round's agent steps.
+    random_episodes: u64,
+    first_round: u64,
+    /// Agent steps actors may lead by.
+    tolerance: u64,
+    /// Updates allowed from the start.
+    allowed: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self { budget: 1_000_000, random_episodes: 0, first_round: 0, tolerance: 1000, allowed: 0 }
+    }
+}
+
+/// A learner serving on loopback.
+struct Learner {
+    url: String,
+    probe: Arc<Probe>,
+    stop: Option<oneshot::Sender<()>>,
+    served: tokio::task::JoinHandle<iqrl_learner::Result<ServiceState>>,
+}
+
+impl Learner {
+    async fn start(limits: Limits, resumed: Option<ServiceState>) -> Self {
+        let cfg = Config::resolve(Some(TASK), None, &[]).unwrap();
+        let spec = TaskSpec::of(TASK, 2).unwrap();
+        let mut settings = Settings::from_config(&cfg, spec, None, Security::default());
+        let l = &mut settings.learner_loop;
+        l.limiter =
+            RateLimiter::new(1.0, limits.random_episodes, limits.tolerance, limits.first_round);
+        l.env_step_budget = limits.budget;
+        l.checkpoint_every_episodes = 0;
+        let probe = Arc::new(Probe::default());
+        probe.allowed.store(limits.allowed, Ordering::SeqCst);
+        let backend = Fake { replay: ReplayBuffer::new(10_000, OBS, 1, 1), probe: probe.clone() };
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        let (tx, rx) = oneshot::channel::<()>();
+        let served = tokio::spawn(service::run(listener, settings, backend, resumed, async {
+            let _ = rx.await;
+        }));
+        Self { url, probe, stop: Some(tx), served }
+    }
+
+    async fn client(&self) -> LearnerClient<Channel> {
+        LearnerClient::connect(self.url.clone()).await.unwrap()
+    }
+
+    /// Stops the service (unless the run ended by itself) and returns its final counters.
+    async fn finish(mut self) -> ServiceState {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        let served = tokio::time::timeout(Duration::from_secs(10), self.served);
+        served.await.expect("the service stops").unwrap().unwrap()
+    }
+
+    fn allow_updates(&self, n: u64) {
+        self.probe.allowed.fetch_add(n, Ordering::SeqCst);
+    }
+}
+
+fn request(role: Role, actor_id: u64, next_seq: u64) -> RegisterRequest {
+    RegisterRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: TASK.into(),
+        obs_dim: OBS as u32,
+        action_dim: 1,
+        action_repeat: 2,
+        role: role as i32,
+        num_envs: 1,
+        actor_id,
+        next_seq,
+    }
+}
+
+async fn register(c: &mut LearnerClient<Channel>, req: RegisterRequest) -> RegisterReply {
+    c.register(req).await.unwrap().into_inner()
+}
+
+/// A chunk of `steps` agent steps of env 0, starting an episode when `reset`, ending it
+/// (time limit) at its last step when `end`.
+fn chunk(actor_id: u64, seq: u64, steps: usize, reset: bool, end: bool) -> TransitionChunk {
+    TransitionChunk {
+        actor_id,
+        seq,
+        weights_version: 0,
+        segments: vec![EnvSegment {
+            env_index: 0,
+            reset_obs: if reset { vec![0.1; OBS] } else { Vec::new() },
+            actions: vec![0.5; steps],
+            rewards: vec![1.0; steps],
+            next_obs: vec![0.2; steps * OBS],
+            terminated: vec![false; steps],
+            truncated: (0..steps).map(|i| end && i + 1 == steps).collect(),
+        }],
+    }
+}
+
+/// One ingest stream: chunks go in one at a time, acks come back.
+struct Stream {
+    tx: mpsc::Sender<TransitionChunk>,
+    acks: Streaming<Ack>,
+}
+
+impl Stream {
+    async fn open(c: &mut LearnerClient<Channel>) -> Self {
+        let (tx, rx) = mpsc::channel(8);
+        let acks = c.ingest(ReceiverStream::new(rx)).await.unwrap().into_inner();
+        Self { tx, acks }
+    }
+
+    async fn send(&mut self, c: TransitionChunk) {
+        self.tx.send(c).await.unwrap();
+    }
+
+    /// The next ack (`Ok(None)`: the learner closed the stream).
+    async fn next(&mut self) -> Result<Option<Ack>, Status> {
+        tokio::time::timeout(Duration::from_secs(5), self.acks.message()).await.expect("an answer")
+    }
+
+    /// Ends the stream as an actor that stops does; the learner answers with its end.
+    /// (The service stops only once every open ingest stream has ended.)
+    async fn close(mut self) {
+        drop(self.tx);
+        assert!(self.acks.message().await.unwrap().is_none());
+    }
+
+    /// Sends `c` and returns the sequence number its ack acknowledges.
+    async fn acked(&mut self, c: TransitionChunk) -> u64 {
+        self.send(c).await;
+        self.next().await.unwrap().expect("an ack").acked_seq
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resent_chunk_is_acknowledged_not_stored_and_a_gap_is_refused() {
+    let learner = Learner::start(Limits::default(), None).await;
+    let mut c = learner.client().await;
+    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let mut s = Stream::open(&mut c).await;
+    assert_eq!(s.acked(chunk(id, 0, 3, true, false)).await, 0);
+    // A resend after a reconnect: answered with the same ack, dropped.
+    assert_eq!(s.acked(chunk(id, 0, 3, true, false)).await, 0);
+    assert_eq!(s.acked(chunk(id, 1, 2, false, false)).await, 1);
+    // Chunk 2 never came: chunk 3 is refused, naming the expected number.
+    s.send(chunk(id, 3, 2, false, false)).await;
+    let e = s.next().await.unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().starts_with("seq: expected 2"), "{}", e.message());
+    let st = learner.finish().await;
+    assert_eq!((st.agent_steps, st.env_steps, st.duplicate_chunks), (5, 10, 1), "{st:?}");
+    assert_eq!(st.actors[&id].next_seq, 2);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn after_lost_continuity_steps_are_dropped_until_the_next_reset() {
+    // A learner resumed from a checkpoint that had stored actor 1's chunks 0 and 1,
+    // while the actor holds nothing below chunk 5 (it had 2..4 acknowledged since).
+    let mut resumed = ServiceState { next_actor_id: 2, ..Default::default() };
+    resumed.actors.insert(1, ActorRecord { num_envs: 1, next_seq: 2, ..Default::default() });
+    let learner = Learner::start(Limits::default(), Some(resumed)).await;
+    let mut c = learner.client().await;
+    let reply = register(&mut c, request(Role::Train, 1, 5)).await;
+    assert_eq!((reply.actor_id, reply.next_seq), (1, 5));
+    let mut s = Stream::open(&mut c).await;
+    // The rest of the episode that was open before: acknowledged, but its steps dropped.
+    assert_eq!(s.acked(chunk(1, 5, 3, false, false)).await, 5);
+    assert_eq!(s.acked(chunk(1, 6, 4, false, true)).await, 6);
+    // A new episode is stored again.
+    assert_eq!(s.acked(chunk(1, 7, 2, true, false)).await, 7);
+    s.close().await;
+    let st = learner.finish().await;
+    assert_eq!((st.dropped_transitions, st.agent_steps), (7, 2), "{st:?}");
+    assert_eq!(st.episodes, 0, "an episode without its start is not counted");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn roles_and_registrations_are_enforced() {
+    let learner = Learner::start(Limits::default(), None).await;
+    let mut c = learner.client().await;
+    // An evaluator sends no transitions.
+    let eval = register(&mut c, request(Role::Eval, 0, 0)).await.actor_id;
+    let mut s = Stream::open(&mut c).await;
+    s.send(chunk(eval, 0, 2, true, false)).await;
+    let e = s.next().await.unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains("eval role"), "{}", e.message());
+    // An id this learner never handed out.
+    let mut s = Stream::open(&mut c).await;
+    s.send(chunk(99, 0, 2, true, false)).await;
+    let e = s.next().await.unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().starts_with("actor_id: 99 is not registered"), "{}", e.message());
+    // A train actor that comes back with another number of envs.
+    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let e = c.register(RegisterRequest { num_envs: 3, ..request(Role::Train, id, 0) }).await;
+    let e = e.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("num_envs"), "{}", e.message());
+    // An env index beyond what it registered.
+    let mut s = Stream::open(&mut c).await;
+    let mut bad = chunk(id, 0, 2, true, false);
+    bad.segments[0].env_index = 1;
+    s.send(bad).await;
+    let e = s.next().await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("segments[0].env_index"), "{}", e.message());
+    let st = learner.finish().await;
+    assert_eq!(st.agent_steps, 0, "nothing of the refused chunks was stored: {st:?}");
+    assert!(st.actors[&eval].eval && !st.actors[&id].eval);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_budget_ends_storing_publishes_final_weights_and_ends_the_run() {
+    // One random episode of 10 agent steps, then its 10 updates (the sync trainer's
+    // first round); the budget is those 20 env steps.
+    let limits = Limits {
+        budget: 20,
+        random_episodes: 1,
+        first_round: 10,
+        allowed: u64::MAX,
+        ..Default::default()
+    };
+    let learner = Learner::start(limits, None).await;
+    let mut c = learner.client().await;
+    let mut weights = c.weights(WeightsRequest { actor_id: 0 }).await.unwrap().into_inner();
+    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let mut s = Stream::open(&mut c).await;
+    s.send(chunk(id, 0, 10, true, true)).await;
+    let ack = s.next().await.unwrap().unwrap();
+    let counters = ack.counters.unwrap();
+    assert!(counters.done && counters.learning_started, "{counters:?}");
+    // Past the budget a chunk is neither stored nor acknowledged: the stream closes.
+    s.send(chunk(id, 1, 5, true, false)).await;
+    assert!(s.next().await.unwrap().is_none());
+    // The last weights are final, made after the owed updates.
+    let mut last = None;
+    while let Ok(Some(u)) = weights.message().await {
+        last = Some(u);
+    }
+    let last = last.expect("weights were published");
+    assert!(last.is_final && last.counters.unwrap().updates == 10, "{last:?}");
+    // The run ends by itself: no shutdown is sent before it has.
+    let served = tokio::time::timeout(Duration::from_secs(10), learner.served).await;
+    let st = served.expect("the run ends at the budget").unwrap().unwrap();
+    assert_eq!((st.env_steps, st.agent_steps, st.updates, st.episodes), (20, 10, 10, 1));
+    assert_eq!(learner.probe.updates.load(Ordering::SeqCst), 10);
+    assert!(learner.probe.checkpoints.load(Ordering::SeqCst) >= 1);
+    let saved: ServiceState =
+        serde_json::from_str(&learner.probe.last_checkpoint.lock().unwrap()).unwrap();
+    assert_eq!(saved, st, "the final checkpoint holds the final counters");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_rate_limiter_holds_acks_until_updates_catch_up() {
+    // UTD 1 from the first step; actors may lead by 2 agent steps; no update allowed yet.
+    let learner = Learner::start(Limits { tolerance: 2, ..Default::default() }, None).await;
+    let mut c = learner.client().await;
+    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let mut s = Stream::open(&mut c).await;
+    // Learning starts at the first chunk's steps; the second is 3 steps the learner owes.
+    assert_eq!(s.acked(chunk(id, 0, 3, true, false)).await, 0);
+    assert_eq!(s.acked(chunk(id, 1, 3, false, false)).await, 1);
+    // 3 owed > 2 tolerated: the third chunk waits, unacknowledged.
+    s.send(chunk(id, 2, 3, false, false)).await;
+    let held = tokio::time::timeout(Duration::from_millis(600), s.acks.message()).await;
+    assert!(held.is_err(), "acknowledged while 3 updates were owed: {held:?}");
+    // One update: 2 owed, within the tolerance; the chunk is stored and acknowledged.
+    learner.allow_updates(1);
+    let ack = s.next().await.unwrap().unwrap();
+    assert_eq!(ack.acked_seq, 2);
+    assert_eq!(ack.counters.unwrap().updates, 1);
+    s.close().await;
+    let st = learner.finish().await;
+    assert_eq!((st.agent_steps, st.updates), (9, 1), "{st:?}");
+}
