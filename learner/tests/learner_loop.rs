@@ -233,23 +233,27 @@ async fn a_resent_chunk_is_acknowledged_not_stored_and_a_gap_is_refused() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn after_lost_continuity_steps_are_dropped_until_the_next_reset() {
-    // A learner resumed from a checkpoint that had stored actor 1's chunks 0 and 1,
-    // while the actor holds nothing below chunk 5 (it had 2..4 acknowledged since).
+    // A learner restarted from a checkpoint holding all of actor 1's chunks before 5.
     let mut resumed = ServiceState { next_actor_id: 2, ..Default::default() };
-    resumed.actors.insert(1, ActorRecord { num_envs: 1, next_seq: 2, ..Default::default() });
+    resumed.actors.insert(1, ActorRecord { num_envs: 1, next_seq: 5, ..Default::default() });
     let learner = Learner::start(Limits::default(), Some(resumed)).await;
     let mut c = learner.client().await;
     let reply = register(&mut c, request(Role::Train, 1, 5)).await;
     assert_eq!((reply.actor_id, reply.next_seq), (1, 5));
     let mut s = Stream::open(&mut c).await;
-    // The rest of the episode that was open before: acknowledged, but its steps dropped.
+    // The rest of the episode that was open before the restart: acknowledged, dropped.
     assert_eq!(s.acked(chunk(1, 5, 3, false, false)).await, 5);
-    assert_eq!(s.acked(chunk(1, 6, 4, false, true)).await, 6);
     // A new episode is stored again.
-    assert_eq!(s.acked(chunk(1, 7, 2, true, false)).await, 7);
+    assert_eq!(s.acked(chunk(1, 6, 2, true, false)).await, 6);
+    // The actor comes back stating chunks 7 and 8 acknowledged, which this learner never
+    // stored (as after a resume from an older checkpoint): its open episode loses
+    // continuity too, until its next reset.
+    assert_eq!(register(&mut c, request(Role::Train, 1, 9)).await.next_seq, 9);
+    assert_eq!(s.acked(chunk(1, 9, 4, false, true)).await, 9);
+    assert_eq!(s.acked(chunk(1, 10, 2, true, false)).await, 10);
     s.close().await;
     let st = learner.finish().await;
-    assert_eq!((st.dropped_transitions, st.agent_steps), (7, 2), "{st:?}");
+    assert_eq!((st.dropped_transitions, st.agent_steps), (7, 4), "{st:?}");
     assert_eq!(st.episodes, 0, "an episode without its start is not counted");
 }
 
