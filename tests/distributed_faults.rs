@@ -15,7 +15,12 @@ fn actor_and_learner_deaths_are_survived() {
     let d = dir.path();
     let run = d.join("run");
     let budget = 16_000; // 8000 agent steps, 16 episodes
-    let (learner1, addr) = learner(d, "learner1", "127.0.0.1:0", &fresh_args(&run, budget, &[]));
+    let mut args = fresh_args(&run, budget, &[]);
+    args.extend(["--publish-every-updates".to_string(), "50".into()]);
+    let (learner1, addr) = learner(d, "learner1", "127.0.0.1:0", &args);
+    // The flag is recorded in the run's config.
+    let stored = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(stored.contains("[distributed]\npublish_every_updates = 50\n"), "{stored}");
     let url = format!("http://{addr}");
     let actor = |name: &str| {
         let a: Vec<String> =
@@ -64,9 +69,12 @@ fn actor_and_learner_deaths_are_survived() {
     let saved = saved_state(&run);
     std::thread::sleep(Duration::from_secs(2)); // the actors lose the learner and back off
 
-    // Resume on the same address; the actors find it again on their own.
-    let (mut learner2, addr2) =
-        learner(d, "learner2", &addr, &["--resume".to_string(), run.display().to_string()]);
+    // Resume on the same address (the actors find it again on their own); `--resume`
+    // restores the stored `[distributed]` values, and a flag given now overrides its key
+    // (and says so).
+    let run_arg = run.display().to_string();
+    let resume = ["--resume", &run_arg, "--tolerance-steps", "300"].map(String::from);
+    let (mut learner2, addr2) = learner(d, "learner2", &addr, &resume);
     assert_eq!(addr2, addr);
     let s = wait_status(&run, &learner2, Duration::from_secs(60), "the resumed learner", |s| {
         st(s, "updates") >= saved["updates"].as_u64().unwrap()
@@ -95,7 +103,10 @@ fn actor_and_learner_deaths_are_survived() {
     for p in [&b, &c] {
         assert!(p.summary()["reconnects"].as_u64().unwrap() >= 1, "{}", p.stdout());
     }
-    assert!(learner2.stderr().contains("resumed"), "{}", learner2.log_tail());
+    let log = without_colours(&learner2.stderr());
+    assert!(log.contains("resumed"), "{}", learner2.log_tail());
+    assert!(log.contains("publish_every_updates=50 tolerance_steps=300"), "{log}");
+    assert!(log.contains("overrides the run's config.toml"), "{log}");
 }
 
 fn a_id(s: &serde_json::Value, _a: &Proc) -> u64 {
@@ -123,4 +134,18 @@ fn saved_state(run: &std::path::Path) -> serde_json::Value {
 
 fn saved_episodes(run: &std::path::Path) -> u64 {
     saved_state(run)["episodes"].as_u64().unwrap_or(0)
+}
+
+/// `text` without the terminal colour codes of the log lines.
+fn without_colours(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            chars.by_ref().take_while(|&c| c != 'm').for_each(drop);
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }

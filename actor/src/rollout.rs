@@ -123,6 +123,15 @@ fn uniform(spec: &TaskSpec, k: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
         .collect()
 }
 
+/// The environments the learner seeded for this actor, and an untrained policy for them.
+#[cfg(feature = "python")]
+fn env_and_policy(cfg: &Config, reply: &RegisterReply) -> Result<(crate::env::VecEnv, Policy)> {
+    let t = &cfg.train;
+    let env = crate::env::VecEnv::with_seeds(&t.task, &reply.env_seeds, t.action_repeat)?;
+    let policy = Policy::new(cfg, env.spec());
+    Ok((env, policy))
+}
+
 /// The train role until the learner is done, `stop` is set, or `max_env_steps`.
 #[cfg(feature = "python")]
 pub fn train(
@@ -133,12 +142,10 @@ pub fn train(
     stop: &Arc<AtomicBool>,
 ) -> Result<Summary> {
     use rand::SeedableRng;
-    let mut env =
-        crate::env::VecEnv::with_seeds(&cfg.train.task, &reply.env_seeds, cfg.train.action_repeat)?;
+    let (mut env, mut policy) = env_and_policy(cfg, reply)?;
     let spec = env.spec().clone();
     let k = env.num_envs();
     let od = spec.obs_dim;
-    let mut policy = Policy::new(cfg, &spec);
     // Random actions get their own stream, derived like the env seeds.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(iqrl_common::env::env_seed(
         reply.run_seed,
@@ -222,11 +229,8 @@ pub fn eval(
     cfg: &Config,
     stop: &Arc<AtomicBool>,
 ) -> Result<Summary> {
-    let mut env =
-        crate::env::VecEnv::with_seeds(&cfg.train.task, &reply.env_seeds, cfg.train.action_repeat)?;
-    let spec = env.spec().clone();
+    let (mut env, mut policy) = env_and_policy(cfg, reply)?;
     let k = env.num_envs();
-    let mut policy = Policy::new(cfg, &spec);
     let every = cfg.train.eval_every_episodes.max(1) as u64;
     let want = cfg.train.eval_episodes.max(1) as usize;
     let mut sum = Summary { actor_id: reply.actor_id, role: "eval".into(), ..Default::default() };

@@ -82,11 +82,20 @@ struct Limits {
     tolerance: u64,
     /// Updates allowed from the start.
     allowed: u64,
+    /// Publish weights every this many updates.
+    publish_every: u64,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { budget: 1_000_000, random_episodes: 0, first_round: 0, tolerance: 1000, allowed: 0 }
+        Self {
+            budget: 1_000_000,
+            random_episodes: 0,
+            first_round: 0,
+            tolerance: 1000,
+            allowed: 0,
+            publish_every: 100,
+        }
     }
 }
 
@@ -108,6 +117,7 @@ impl Learner {
             RateLimiter::new(1.0, limits.random_episodes, limits.tolerance, limits.first_round);
         l.env_step_budget = limits.budget;
         l.checkpoint_every_episodes = 0;
+        l.publish_every_updates = limits.publish_every;
         let probe = Arc::new(Probe::default());
         probe.allowed.store(limits.allowed, Ordering::SeqCst);
         let backend = Fake { replay: ReplayBuffer::new(10_000, OBS, 1, 1), probe: probe.clone() };
@@ -296,12 +306,13 @@ async fn roles_and_registrations_are_enforced() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_budget_ends_storing_publishes_final_weights_and_ends_the_run() {
     // One random episode of 10 agent steps, then its 10 updates (the sync trainer's
-    // first round); the budget is those 20 env steps.
+    // first round); the budget is those 20 env steps. Weights every 5 updates.
     let limits = Limits {
         budget: 20,
         random_episodes: 1,
         first_round: 10,
         allowed: u64::MAX,
+        publish_every: 5,
         ..Default::default()
     };
     let learner = Learner::start(limits, None).await;
@@ -327,6 +338,9 @@ async fn the_budget_ends_storing_publishes_final_weights_and_ends_the_run() {
     let served = tokio::time::timeout(Duration::from_secs(10), learner.served).await;
     let st = served.expect("the run ends at the budget").unwrap().unwrap();
     assert_eq!((st.env_steps, st.agent_steps, st.updates, st.episodes), (20, 10, 10, 1));
+    // The initial weights, then after updates 5 and 10; the 10th is final, and the end of
+    // the budget publishes no second final version.
+    assert_eq!((st.weights_version, last.version), (3, 3), "{st:?}");
     assert_eq!(learner.probe.updates.load(Ordering::SeqCst), 10);
     assert!(learner.probe.checkpoints.load(Ordering::SeqCst) >= 1);
     let saved: ServiceState =

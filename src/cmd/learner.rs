@@ -108,7 +108,12 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
             _ => None,
         },
     };
-    tracing::info!(run = %run.root().display(), task = %cfg.train.task, resumed, "learner starting");
+    let d = &cfg.distributed;
+    tracing::info!(
+        run = %run.root().display(), task = %cfg.train.task, resumed,
+        publish_every_updates = d.publish_every_updates, tolerance_steps = d.tolerance_steps,
+        wait_final_eval = d.wait_final_eval, "learner starting"
+    );
     let settings = Settings::from_config(&cfg, spec, Some(run), security);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async {
@@ -175,4 +180,24 @@ pub fn read_token(path: Option<&std::path::Path>) -> anyhow::Result<Option<Strin
     let t = String::from_utf8(read(p)?).context("the token file is not UTF-8")?.trim().to_string();
     anyhow::ensure!(!t.is_empty(), "the token file {} is empty", p.display());
     Ok(Some(t))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_on_resume_override_only_their_keys() {
+        let mut stored = Config::default();
+        stored.distributed.tolerance_steps = 100;
+        stored.distributed.publish_every_updates = 7;
+        assert_eq!(with_resume_overrides(stored.clone(), &[]).unwrap(), stored);
+        let flags = [integer_override("distributed.tolerance_steps", 300)];
+        let cfg = with_resume_overrides(stored.clone(), &flags).unwrap();
+        assert_eq!(
+            (cfg.distributed.tolerance_steps, cfg.distributed.publish_every_updates),
+            (300, 7)
+        );
+        assert_eq!(cfg.train, stored.train);
+    }
 }

@@ -210,7 +210,11 @@ impl<B: Backend> LearnerLoop<B> {
                     updates = self.st.updates,
                     "budget spent"
                 );
-                self.publish_weights()?;
+                // The last update may have published the final weights already: one final
+                // version only, so that its evaluation is the one the service waits for.
+                if !self.publish.borrow().is_final {
+                    self.publish_weights()?;
+                }
                 self.checkpoint()?;
             }
             self.maybe_status();
