@@ -80,6 +80,11 @@ fn certificates(dir: &Path) {
     );
 }
 
+/// The task's observation size.
+fn obs_dim() -> usize {
+    iqrl_common::TaskSpec::of(TASK, 2).unwrap().obs_dim
+}
+
 fn chunk(actor_id: u64, seq: u64, reward: f32, action: f32) -> TransitionChunk {
     TransitionChunk {
         actor_id,
@@ -87,10 +92,10 @@ fn chunk(actor_id: u64, seq: u64, reward: f32, action: f32) -> TransitionChunk {
         weights_version: 0,
         segments: vec![EnvSegment {
             env_index: 0,
-            reset_obs: vec![0.0; 5],
+            reset_obs: vec![0.0; obs_dim()],
             actions: vec![action],
             rewards: vec![reward],
-            next_obs: vec![0.0; 5],
+            next_obs: vec![0.0; obs_dim()],
             terminated: vec![false],
             truncated: vec![false],
         }],
@@ -171,7 +176,7 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
     let good_req = RegisterRequest {
         protocol_version: PROTOCOL_VERSION,
         task: TASK.into(),
-        obs_dim: 5,
+        obs_dim: obs_dim() as u32,
         action_dim: 1,
         action_repeat: 2,
         role: Role::Train as i32,

@@ -26,8 +26,11 @@ use tonic::transport::Channel;
 use tonic::{Code, Status, Streaming};
 
 const TASK: &str = "cartpole-balance";
-/// cartpole's observation and action sizes.
-const OBS: usize = 5;
+
+/// The task's observation size (its action has one dimension).
+fn obs_dim() -> usize {
+    TaskSpec::of(TASK, 2).unwrap().obs_dim
+}
 
 /// What the fake backend lets the test see and steer.
 #[derive(Default)]
@@ -120,7 +123,8 @@ impl Learner {
         l.publish_every_updates = limits.publish_every;
         let probe = Arc::new(Probe::default());
         probe.allowed.store(limits.allowed, Ordering::SeqCst);
-        let backend = Fake { replay: ReplayBuffer::new(10_000, OBS, 1, 1), probe: probe.clone() };
+        let backend =
+            Fake { replay: ReplayBuffer::new(10_000, obs_dim(), 1, 1), probe: probe.clone() };
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let url = format!("http://{}", listener.local_addr().unwrap());
         let (tx, rx) = oneshot::channel::<()>();
@@ -152,7 +156,7 @@ fn request(role: Role, actor_id: u64, next_seq: u64) -> RegisterRequest {
     RegisterRequest {
         protocol_version: PROTOCOL_VERSION,
         task: TASK.into(),
-        obs_dim: OBS as u32,
+        obs_dim: obs_dim() as u32,
         action_dim: 1,
         action_repeat: 2,
         role: role as i32,
@@ -175,10 +179,10 @@ fn chunk(actor_id: u64, seq: u64, steps: usize, reset: bool, end: bool) -> Trans
         weights_version: 0,
         segments: vec![EnvSegment {
             env_index: 0,
-            reset_obs: if reset { vec![0.1; OBS] } else { Vec::new() },
+            reset_obs: if reset { vec![0.1; obs_dim()] } else { Vec::new() },
             actions: vec![0.5; steps],
             rewards: vec![1.0; steps],
-            next_obs: vec![0.2; steps * OBS],
+            next_obs: vec![0.2; steps * obs_dim()],
             terminated: vec![false; steps],
             truncated: (0..steps).map(|i| end && i + 1 == steps).collect(),
         }],
