@@ -71,24 +71,36 @@ fn every_acknowledged_transition_is_stored_once_and_weights_advance() {
         let id = x["actor_id"].as_u64().unwrap();
         assert!(s["state"]["actors"][id.to_string()]["acted_version"].as_u64().unwrap() > 1, "{s}");
     }
-    // Evaluations: same CSV format as `iqrl train`, tagged with the weights version;
-    // the last one is of the final weights.
+    // Evaluations: the columns of `iqrl train` (returns, updates, latent diagnostics,
+    // the last update's statistics), then the weights version; the last one is of the
+    // final weights, after every update.
     let csv = std::fs::read_to_string(run.join("eval.csv")).unwrap();
     let mut lines = csv.lines();
-    assert!(
-        lines
-            .next()
-            .unwrap()
-            .starts_with("env_step,episode,return_mean,return_std,weights_version"),
-        "{csv}"
-    );
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header[..5], ["env_step", "episode", "return_mean", "return_std", "return_min"]);
+    assert_eq!(header.last(), Some(&"weights_version"), "{csv}");
+    let at =
+        |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("{name}"));
     let rows: Vec<Vec<f64>> =
         lines.map(|l| l.split(',').map(|x| x.parse().unwrap()).collect()).collect();
     assert!(rows.len() >= 2, "{csv}");
     let last = rows.last().unwrap();
-    assert_eq!(last[4] as u64, st(&s, "weights_version"), "{csv}");
+    assert_eq!(last[at("weights_version")] as u64, st(&s, "weights_version"), "{csv}");
     assert_eq!(last[0] as u64, st(&s, "env_steps"), "{csv}");
+    assert_eq!(last[at("updates")] as u64, st(&s, "updates"), "{csv}");
+    // The latent has 16 x 2 entries: a square batch of them, a rank between 1
+    // and full, codes in use, and the losses of the last update.
+    assert_eq!(last[at("rank_full")], 32.0, "{csv}");
+    let rank = last[at("rank_1e-2")];
+    assert!(rank >= 1.0 && rank <= last[at("rank_abs_1e-2")], "{csv}");
+    assert!(last[at("active_codebook_pct_mean")] > 0.0, "{csv}");
+    assert!(last[at("critic_loss")].is_finite(), "{csv}");
     assert!(rows.iter().all(|r| r[2].is_finite() && r[2] >= 0.0), "{csv}");
+    // train.csv: the synchronous trainer's columns.
+    let train = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    let header = train.lines().next().unwrap();
+    assert!(header.starts_with("env_step,update,rep_loss"), "{header}");
+    assert!(header.ends_with("explore_std,replay_size,wall_s"), "{header}");
     assert!(eval.summary()["episodes"].as_u64().unwrap() >= 2);
     // The final checkpoint exists.
     assert!(run.join("checkpoints/latest").is_file());

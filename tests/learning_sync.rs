@@ -1,14 +1,19 @@
 //! The synchronous trainer end to end: the real `iqrl train` binary as a child process,
 //! real dm_control, real files.
 //!
-//! - Learning: cartpole-balance with reduced network sizes (latent 32 x 2, MLPs [128, 128],
-//!   batch 128), 2 random episodes, n-step 3 and the exploration decay over 10 episodes
-//!   reaches a mean deterministic eval return (5 episodes) above [`LEARN_THRESHOLD`] at
-//!   some evaluation after learning starts, within 16 000 env steps. Measured: 649 at
-//!   12 000 steps (seed 3; the untrained policy scores ~160-310); 4 min 42 s wall
-//!   (1 min 46 s CPU) on the shared 2-core VM under load 5-8.
-//! - The same seed gives the same eval.csv on CPU; the latent has full rank at the
-//!   start of training with FSQ (the row written before the first update).
+//! - Learning, a regression test of one trajectory: seed 3 of cartpole-balance with
+//!   reduced network sizes (latent 32 x 2, MLPs [128, 128], batch 128), 2 random
+//!   episodes, n-step 3 and the exploration decay over 10 episodes reaches a mean
+//!   deterministic eval return (5 episodes) above [`LEARN_THRESHOLD`] at some evaluation
+//!   after learning starts, within 16 000 env steps. One fixed seed (the trainer is
+//!   deterministic on CPU), so a failure says this trajectory changed, not that the
+//!   method stopped learning on average. Measured: 649 at 12 000 steps (the untrained
+//!   policy scores ~160-310); 4 min 42 s wall (1 min 46 s CPU) on the shared 2-core VM
+//!   under load 5-8.
+//! - The same seed gives the same eval.csv on CPU; at the start of training with FSQ
+//!   (the row written before the first update) the diagnostic batch, as many latents as
+//!   the latent has entries, has full numerical rank, and the rank with the authors'
+//!   relative tolerance is at most the absolute-tolerance rank.
 //! - The no-quantisation ablation runs and reports its rank (and no codebook).
 
 use std::path::{Path, PathBuf};
@@ -89,7 +94,7 @@ fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
 }
 
 #[test]
-fn sync_trainer_learns_cartpole_balance() {
+fn seed_3_trajectory_of_the_sync_trainer_learns_cartpole_balance() {
     let (_t, dir) = tmp("learn");
     let rows = train(&dir, 16_000, SMALL, &[]);
     let last = rows.last().unwrap();
@@ -101,10 +106,13 @@ fn sync_trainer_learns_cartpole_balance() {
         .fold(f64::MIN, f64::max);
     let returns: Vec<f64> = rows.iter().map(|r| col(r, "return_mean")).collect();
     assert!(best_late > LEARN_THRESHOLD, "eval returns {returns:?} never passed {LEARN_THRESHOLD}");
-    // The start-of-training row (before any update) has a full-rank FSQ latent.
+    // The start-of-training row (before any update): 32 x 2 latent entries, a square
+    // diagnostic batch of full numerical rank; the relative tolerance max(t, t * s_max)
+    // counts no more singular values than the absolute one.
     let start =
         rows.iter().find(|r| col(r, "updates") == 0.0 && col(r, "rank_full") > 0.0).unwrap();
-    assert_eq!(col(start, "rank_pct_1e-3"), 100.0, "{start:?}");
+    assert_eq!(col(start, "rank_full"), 64.0, "{start:?}");
+    assert_ranks_ordered(start);
     assert!(col(last, "active_codebook_pct_mean") > 0.0);
 }
 
@@ -123,15 +131,31 @@ fn same_seed_same_eval_csv_and_no_quantisation_reports_rank() {
     assert_eq!(rows.len(), 4);
     assert_eq!(col(&rows[0], "updates"), 0.0);
     assert_eq!(col(&rows[3], "updates"), 1500.0);
-    // Full rank at the start with FSQ (16 x 2 = 32 latent entries).
+    // Full numerical rank at the start with FSQ (16 x 2 = 32 latent entries).
     assert_eq!(col(&rows[0], "rank_full"), 32.0);
-    assert_eq!(col(&rows[0], "rank_1e-3"), 32.0);
+    assert_ranks_ordered(&rows[0]);
 
     let (_c, d3) = tmp("noquant");
     let rows = train(&d3, 3_000, TINY, &["encoder.quantize=false"]);
     for r in &rows {
-        assert!(col(r, "rank_1e-3") >= 1.0 && col(r, "rank_full") == 32.0, "{r:?}");
+        // Without FSQ the latent has d = 16 entries, as in the authors' ablation.
+        assert!(col(r, "rank_1e-3") >= 1.0 && col(r, "rank_full") == 16.0, "{r:?}");
+        assert_ranks_ordered(r);
         assert!(col(r, "active_codebook_pct_mean").is_nan(), "no codebook without FSQ");
         assert!(col(r, "condition_number").is_finite());
+    }
+}
+
+/// Rank at a larger tolerance never exceeds rank at a smaller one, and the relative
+/// (authors') rank never exceeds the absolute one at the same tolerance.
+fn assert_ranks_ordered(r: &[(String, f64)]) {
+    let full = col(r, "rank_full");
+    let mut last_rel = 0.0;
+    let mut last_abs = 0.0;
+    for t in ["1e-1", "1e-2", "1e-3"] {
+        let (rel, abs) = (col(r, &format!("rank_{t}")), col(r, &format!("rank_abs_{t}")));
+        assert!(rel <= abs && abs <= full, "rank_{t} {rel}, rank_abs_{t} {abs}: {r:?}");
+        assert!(rel >= last_rel && abs >= last_abs, "ranks rise as the tolerance falls: {r:?}");
+        (last_rel, last_abs) = (rel, abs);
     }
 }

@@ -13,9 +13,43 @@
 //!   dimension, the number of distinct FSQ codes the batch uses over |C| (mean, min and
 //!   max over dimensions, %).
 
+use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
 use iqrl_common::fsq::Fsq;
+
+use crate::agent::Agent;
+use crate::error::Result;
+use crate::replay::ReplayBuffer;
+
+/// Observations used for the latent diagnostics at each evaluation: as many as the
+/// latent has entries, as the authors' code samples them (a square matrix, so full rank
+/// is the latent size).
+pub fn diagnostic_batch(agent: &Agent) -> usize {
+    agent.encoder().latent_size() as usize
+}
+
+/// Samples `n` observations from `replay` and computes the latent diagnostics of their
+/// online encoding; `None` while the replay cannot serve a batch. Both trainers call it
+/// at each evaluation (the synchronous one after its evaluation episodes, the learner
+/// service when an evaluator reports).
+pub fn diagnose(
+    agent: &Agent,
+    replay: &ReplayBuffer,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<LatentDiagnostics>> {
+    if replay.sampleable() == 0 {
+        return Ok(None);
+    }
+    let host = replay.sample(n, 1.min(replay.window()), agent.config().td3.gamma, rng)?;
+    let od = replay.obs_dim();
+    let l1 = host.window + 1;
+    let first: Vec<f32> =
+        (0..n).flat_map(|b| host.obs[b * l1 * od..(b * l1 + 1) * od].iter().copied()).collect();
+    let z = agent.encode(&Tensor::from_slice(&first).view([n as i64, od as i64]));
+    Ok(Some(latent_diagnostics(&z, agent.encoder().fsq.as_ref())))
+}
 
 /// Tolerances of the rank (singular values strictly above count).
 pub const RANK_TOLERANCES: [(f64, &str); 3] = [(1e-1, "1e-1"), (1e-2, "1e-2"), (1e-3, "1e-3")];

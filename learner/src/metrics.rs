@@ -10,22 +10,22 @@
 //! `eval.csv`, one row per evaluation; it starts with
 //! - `env_step`, `episode` (training episodes completed), `return_mean` and `return_std`
 //!   (mean and population std of the undiscounted return over the deterministic
-//!   evaluation episodes), followed by what the writer adds; the synchronous trainer
-//!   writes `return_min`, `return_max`, `episodes` (evaluation episodes averaged),
-//!   `updates`, the latent diagnostics of a replay batch (`rank_1e-1`, `rank_1e-2`,
-//!   `rank_1e-3`: matrix rank with singular values above the threshold; `rank_pct_*`:
-//!   the same in % of the latent size; `rank_full`; `condition_number`;
-//!   `active_codebook_pct_mean|min|max`: distinct FSQ codes per latent dimension in a
-//!   batch, in % of the batch) and the last update's statistics (as in `train.csv`).
+//!   evaluation episodes), then `return_min`, `return_max`, `episodes` (evaluation
+//!   episodes averaged), `updates`, the latent diagnostics of a replay batch
+//!   ([`crate::diagnostics`]: `rank_1e-1`, `rank_1e-2`, `rank_1e-3`: singular values
+//!   above max(t, t x the largest), as the authors' code computes rank; `rank_pct_*`:
+//!   the same in % of the latent size; `rank_abs_*`, `rank_abs_pct_*`: above t alone;
+//!   `rank_full`; `condition_number`; `active_codebook_pct_mean|min|max`: distinct FSQ
+//!   codes per latent dimension in a batch, in % of |C|) and the last update's
+//!   statistics (as in `train.csv`). The learner service writes the same columns and
+//!   appends `weights_version` (the version evaluated; `env_step` is when it was made).
 //!
-//! `train.csv`, one row per `system.log_every_updates` updates; the writer chooses the
-//! columns; these are the spellings in use:
-//! - `update` (updates done), `rep_loss` (Eq. 5), `rep_cosine`, `critic_loss` (Eq. 6),
-//!   `actor_loss` (Eq. 7), `q_mean`, `q_std`, `q_min`, `q_max`, `target_mean`,
-//!   `rep_grad_norm`, `critic_grad_norm`, `explore_std`;
-//! - `replay_size`, `wall_s` (seconds since the run started), and in distributed runs
-//!   `updates_per_s`, `env_steps_per_s`, `weights_lag_mean`, `weights_lag_max` (learner
-//!   weights version minus the version actors act with).
+//! `train.csv`, one row per `system.log_every_updates` updates: `update` (updates
+//! done), `rep_loss` (Eq. 5), `rep_cosine`, `critic_loss` (Eq. 6), `q_mean`, `q_std`,
+//! `q_min`, `q_max`, `target_mean`, `rep_grad_norm`, `critic_grad_norm`, `actor_loss`
+//! (Eq. 7), `explore_std`, `replay_size`, `wall_s` (seconds since the trainer, or the
+//! learner process, started). Both writers write these columns; the learner service's
+//! counters are also in `status.json`.
 //!
 //! # TensorBoard tags
 //! Each row is also written as one TensorBoard event at step `env_step` under `tb/`,

@@ -10,7 +10,7 @@ use iqrl_learner::diagnostics::latent_diagnostics;
 use iqrl_learner::replay::{Batch, ReplayBuffer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use support::{cuda_cfg_or_skip, dims, lock, replay, small_cfg};
+use support::{cuda_cfg, dims, lock, replay, small_cfg};
 use tch::{nn, Device, Kind, Tensor};
 
 fn values(stats: &iqrl_learner::agent::UpdateStats) -> Vec<(&'static str, f64)> {
@@ -52,22 +52,24 @@ fn fast_update_equals_plain_update_paper_config() {
     same_updates(&small_cfg());
 }
 
-/// The CUDA path (issue 8): on a GPU the optimised update runs on the device and agrees
-/// with the plain update there; without one the test says why it did nothing.
+/// The CUDA path: on a GPU the optimised update runs on the device and agrees with the
+/// plain update there.
 #[test]
-fn cuda_update_equals_plain_update_when_a_gpu_is_present() {
-    let Some(cfg) = cuda_cfg_or_skip() else { return };
+#[ignore = "needs a CUDA device; bench/gpu.sh runs it (--include-ignored)"]
+fn cuda_update_equals_plain_update_on_cuda() {
+    let cfg = cuda_cfg();
     let _guard = lock();
     // cuBLAS may reorder sums between the two paths: a looser tolerance than on CPU.
     same_updates_on(&cfg, Device::Cuda(0), 1e-4);
 }
 
-/// CUDA graphs (issue 8): on a GPU, updates replayed from the captured graphs (after
-/// the eager warm-up, both phases of TD3's delayed actor step) give the same statistics
-/// and weights as eager updates; without a GPU the test says why it did nothing.
+/// CUDA graphs: on a GPU, updates replayed from the captured graphs (after the eager
+/// warm-up, both phases of TD3's delayed actor step) give the same statistics and
+/// weights as eager updates.
 #[test]
-fn cuda_graph_updates_equal_eager_updates_when_a_gpu_is_present() {
-    let Some(mut cfg) = cuda_cfg_or_skip() else { return };
+#[ignore = "needs a CUDA device; bench/gpu.sh runs it (--include-ignored)"]
+fn cuda_graph_updates_equal_eager_updates_on_cuda() {
+    let mut cfg = cuda_cfg();
     let _guard = lock();
     cfg.system.cuda_graphs = true;
     // Target-policy noise off: graphs and eager draw from the generator at different

@@ -43,6 +43,7 @@ use tch::{Device, Kind, Tensor};
 use iqrl_common::config::{ActorQ, Config, ReplaySampling, TargetEncoder};
 use iqrl_common::nets::{Actor, CriticEnsemble, Dynamics, Encoder, LayerInit, Mlp};
 use iqrl_common::weights;
+use iqrl_common::TaskSpec;
 
 pub use graphed::BatchSource;
 pub use optim::Adam;
@@ -50,19 +51,6 @@ pub use stats::UpdateStats;
 
 use crate::error::{LearnerError, Result};
 use crate::replay::{Batch, DeviceReplay, ReplayBuffer};
-
-/// What the agent needs to know about the environment.
-#[derive(Debug, Clone, PartialEq)]
-pub struct AgentDims {
-    /// Observation size.
-    pub obs_dim: usize,
-    /// Action size.
-    pub action_dim: usize,
-    /// Lower action bounds, `[act]`.
-    pub action_low: Vec<f32>,
-    /// Upper action bounds, `[act]`.
-    pub action_high: Vec<f32>,
-}
 
 /// Window length the replay must serve for `cfg`: `max(H, n)` (n alone without
 /// representation learning).
@@ -139,7 +127,7 @@ pub(crate) struct Draws {
 #[derive(Debug)]
 pub struct Agent {
     cfg: Config,
-    dims: AgentDims,
+    dims: TaskSpec,
     device: Device,
     online: Online,
     targets: Targets,
@@ -186,7 +174,7 @@ fn start_as_copy(target: &mut nn::VarStore, online: &nn::VarStore) {
 }
 
 impl Online {
-    fn new(cfg: &Config, dims: &AgentDims, device: Device) -> Self {
+    fn new(cfg: &Config, dims: &TaskSpec, device: Device) -> Self {
         let (obs, act) = (dims.obs_dim as i64, dims.action_dim as i64);
         let rep_vs = nn::VarStore::new(device);
         let root = rep_vs.root();
@@ -214,7 +202,7 @@ impl Online {
 
 impl Targets {
     /// Targets that start equal to `online`.
-    fn new(cfg: &Config, dims: &AgentDims, online: &Online, device: Device) -> Self {
+    fn new(cfg: &Config, dims: &TaskSpec, online: &Online, device: Device) -> Self {
         let (obs, act) = (dims.obs_dim as i64, dims.action_dim as i64);
         let latent = online.encoder.latent_size();
         let mut encoder_vs = nn::VarStore::new(device);
@@ -234,9 +222,9 @@ impl Targets {
 }
 
 impl Agent {
-    /// A fresh agent for `cfg` and `dims` on `device`. Seeds libtorch's RNG with
-    /// `cfg.train.seed` first, so the same seed gives the same weights and noise.
-    pub fn new(cfg: &Config, dims: &AgentDims, device: Device) -> Result<Self> {
+    /// A fresh agent for `cfg` and the task `dims` on `device`. Seeds libtorch's RNG
+    /// with `cfg.train.seed` first, so the same seed gives the same weights and noise.
+    pub fn new(cfg: &Config, dims: &TaskSpec, device: Device) -> Result<Self> {
         cfg.validate()?;
         tch::manual_seed(cfg.train.seed as i64);
         let online = Online::new(cfg, dims, device);
@@ -268,8 +256,8 @@ impl Agent {
         &self.cfg
     }
 
-    /// Environment sizes.
-    pub fn dims(&self) -> &AgentDims {
+    /// The task's sizes and bounds.
+    pub fn dims(&self) -> &TaskSpec {
         &self.dims
     }
 

@@ -1,9 +1,19 @@
-//! [`Backend`]s of the learner thread: [`AgentBackend`] (the iQRL agent and its replay
+//! [`Backend`]s of the learner loop: [`AgentBackend`] (the iQRL agent and its replay
 //! buffer, what `iqrl learner` runs) and [`ReplayOnly`] (a replay buffer without
 //! learning, what `iqrl bench ingest` measures storing into).
 
-use super::core::Backend;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use iqrl_common::TaskSpec;
+
+use super::learner_loop::Backend;
+use crate::diagnostics::{diagnose, diagnostic_batch, LatentDiagnostics};
 use crate::replay::ReplayBuffer;
+
+/// Mixed into `train.seed` for the diagnostic batches' generator, so that they draw
+/// apart from the replay's own sampling.
+const DIAGNOSTIC_RNG_STREAM: u64 = 0x6469_6167;
 
 /// Stores into a real replay buffer and never learns; weights are a fixed blob.
 pub struct ReplayOnly {
@@ -11,6 +21,9 @@ pub struct ReplayOnly {
     pub replay: ReplayBuffer,
     /// What `acting_weights` returns.
     pub weights: Vec<u8>,
+    /// Called each time a weights version is made, before it is published (the ingest
+    /// bench times the broadcast from here).
+    pub on_publish: Option<Box<dyn FnMut() + Send>>,
 }
 
 impl Backend for ReplayOnly {
@@ -27,6 +40,9 @@ impl Backend for ReplayOnly {
     }
 
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {
+        if let Some(f) = self.on_publish.as_mut() {
+            f();
+        }
         Ok(self.weights.clone())
     }
 
@@ -43,6 +59,10 @@ impl Backend for ReplayOnly {
 pub struct AgentBackend {
     agent: crate::agent::Agent,
     replay: ReplayBuffer,
+    /// The last update's statistics, for the next evaluation row.
+    last_stats: Option<crate::agent::UpdateStats>,
+    /// Draws the diagnostic batches (seeded from `train.seed`).
+    diag_rng: ChaCha8Rng,
     explore: iqrl_common::config::ExploreConfig,
     random_episodes: u64,
     run: iqrl_common::rundir::RunDir,
@@ -53,21 +73,15 @@ impl AgentBackend {
     /// `run` with the service state saved beside it.
     pub fn open(
         cfg: &iqrl_common::Config,
-        spec: &iqrl_actor::env::EnvSpec,
+        spec: &TaskSpec,
         run: &iqrl_common::rundir::RunDir,
         resume: bool,
-    ) -> crate::Result<(Self, Option<super::core::ServiceState>)> {
-        let device = crate::train::parse_device(&cfg.system.device)?;
+    ) -> crate::Result<(Self, Option<super::state::ServiceState>)> {
+        let device = crate::device::device_of(cfg)?;
         if cfg.system.torch_threads > 0 {
             tch::set_num_threads(cfg.system.torch_threads);
         }
-        let dims = crate::agent::AgentDims {
-            obs_dim: spec.obs_dim,
-            action_dim: spec.action_dim,
-            action_low: spec.action_low.clone(),
-            action_high: spec.action_high.clone(),
-        };
-        let agent = crate::agent::Agent::new(cfg, &dims, device)?;
+        let agent = crate::agent::Agent::new(cfg, spec, device)?;
         let replay = ReplayBuffer::new(
             cfg.td3.buffer_size,
             spec.obs_dim,
@@ -77,6 +91,8 @@ impl AgentBackend {
         let mut me = Self {
             agent,
             replay,
+            last_stats: None,
+            diag_rng: ChaCha8Rng::seed_from_u64(cfg.train.seed ^ DIAGNOSTIC_RNG_STREAM),
             explore: cfg.explore.clone(),
             random_episodes: cfg.train.random_episodes as u64,
             run: run.clone(),
@@ -85,7 +101,7 @@ impl AgentBackend {
         Ok((me, state))
     }
 
-    fn restore(&mut self) -> crate::Result<super::core::ServiceState> {
+    fn restore(&mut self) -> crate::Result<super::state::ServiceState> {
         let dir = self.run.checkpoints_dir();
         let Some(path) = crate::checkpoint::latest(&dir)? else {
             return Err(crate::LearnerError::Checkpoint(format!(
@@ -118,8 +134,10 @@ impl Backend for AgentBackend {
 
     fn update(&mut self, want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>> {
         let stats = self.agent.update(&mut self.replay)?;
-        Ok(want_stats
-            .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect()))
+        let values = want_stats
+            .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect());
+        self.last_stats = Some(stats);
+        Ok(values)
     }
 
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>> {
@@ -139,5 +157,20 @@ impl Backend for AgentBackend {
         let dir = self.run.checkpoints_dir();
         crate::checkpoint::save(&dir, &mut self.agent, &extra, Some(&self.replay))?;
         Ok(())
+    }
+
+    fn eval_columns(&mut self) -> crate::Result<Vec<(String, f64)>> {
+        // The current networks, which may be a few updates past the version evaluated
+        // (the synchronous trainer's diagnostics see exactly the evaluated networks).
+        let n = diagnostic_batch(&self.agent);
+        let diag = diagnose(&self.agent, &self.replay, n, &mut self.diag_rng)?
+            .unwrap_or_else(LatentDiagnostics::empty);
+        let stats = match &self.last_stats {
+            Some(s) => s.values(),
+            None => crate::agent::UpdateStats::nan_values(),
+        };
+        let mut cols = diag.columns();
+        cols.extend(stats.into_iter().map(|(k, v)| (k.to_string(), v)));
+        Ok(cols)
     }
 }

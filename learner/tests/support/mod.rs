@@ -4,7 +4,8 @@
 #![allow(dead_code)] // each test binary uses its own part
 
 use iqrl_common::config::Config;
-use iqrl_learner::agent::{replay_window, AgentDims};
+use iqrl_common::TaskSpec;
+use iqrl_learner::agent::replay_window;
 use iqrl_learner::replay::ReplayBuffer;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -28,13 +29,16 @@ pub fn small_cfg() -> Config {
     c
 }
 
-pub fn dims() -> AgentDims {
-    AgentDims {
-        obs_dim: 7,
-        action_dim: 3,
-        action_low: vec![-1.0, -2.0, 0.0],
-        action_high: vec![1.0, 2.0, 1.0],
-    }
+/// A made-up task: 7 observations, 3 actions with uneven bounds.
+pub fn dims() -> TaskSpec {
+    TaskSpec::from_layout(
+        "synthetic",
+        vec![("obs".into(), vec![7])],
+        (vec![-1.0, -2.0, 0.0], vec![1.0, 2.0, 1.0]),
+        Some(100),
+        2,
+    )
+    .unwrap()
 }
 
 /// A replay with a few synthetic episodes of 50 steps (some ending early by termination).
@@ -57,22 +61,21 @@ pub fn replay(cfg: &Config) -> ReplayBuffer {
     r
 }
 
-/// Prints `message` where `cargo test` shows it for a passing test too: straight to the
-/// process's stderr (the test harness captures only `print!`/`eprint!` output).
-/// The harness names each test's thread after the test, which says who is speaking.
-pub fn say(message: &str) {
-    use std::io::Write;
-    let test = std::thread::current().name().unwrap_or("test").to_string();
-    let _ = writeln!(std::io::stderr().lock(), "{test}: {message}");
+/// CUDA device 0, for a test that is run only where one is present (ignored by default,
+/// `--include-ignored` on a GPU machine): without one it fails instead of passing.
+pub fn cuda_device() -> tch::Device {
+    assert!(
+        tch::Cuda::is_available(),
+        "this test needs a CUDA device and libtorch sees none (tch::Cuda::is_available() is false)"
+    );
+    tch::Device::Cuda(0)
 }
 
-/// The small config on CUDA, or `None` after printing why a CUDA test does nothing.
-pub fn cuda_cfg_or_skip() -> Option<Config> {
-    if !tch::Cuda::is_available() {
-        say("skipped: no CUDA device visible to libtorch (tch::Cuda::is_available() is false)");
-        return None;
-    }
+/// The small config on CUDA; fails without a CUDA device (the CUDA tests are ignored
+/// tests, run where a GPU is).
+pub fn cuda_cfg() -> Config {
+    cuda_device();
     let mut cfg = small_cfg();
     cfg.system.device = "cuda".into();
-    Some(cfg)
+    cfg
 }
