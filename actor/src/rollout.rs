@@ -2,7 +2,8 @@
 //! to the learner.
 //!
 //! **Train**: step K environments in lockstep; before learning has started (the random
-//! episodes, counted across all actors by the learner) act uniformly at random, after
+//! episodes, counted across all actors by the learner) act with `train.random_policy`
+//! (uniformly at random, or the untrained actor with noise `explore.std_start`), after
 //! that with the newest weights plus Gaussian noise of the learner's schedule std; cut
 //! the steps into chunks of at most `chunk_steps` agent steps per env (an episode end
 //! always closes a chunk) and hand them to the link, which blocks when the learner
@@ -141,6 +142,7 @@ pub fn train(
     opts: &RolloutOptions,
     stop: &Arc<AtomicBool>,
 ) -> Result<Summary> {
+    use iqrl_common::config::RandomPolicy;
     use rand::SeedableRng;
     let (mut env, mut policy) = env_and_policy(cfg, reply)?;
     let spec = env.spec().clone();
@@ -175,6 +177,10 @@ pub fn train(
             }
             sum.last_version = version;
             policy.act(&obs, k, c.noise_std)?
+        } else if cfg.train.random_policy == RandomPolicy::InitialPolicy && version > 0 {
+            // The warm-up as the authors' code does it: the untrained actor (the
+            // learner's first version) with the starting exploration noise.
+            policy.act(&obs, k, cfg.explore.std_start)?
         } else {
             uniform(&spec, k, &mut rng)
         };
