@@ -196,12 +196,14 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
             c.register(RegisterRequest { action_dim: 6, ..good_req.clone() }).await.unwrap_err();
         assert!(e.message().starts_with("action_dim"), "{}", e.message());
 
-        let id = c.register(good_req.clone()).await.unwrap().into_inner().actor_id;
-        for (bad, field) in [
+        let reply = c.register(good_req.clone()).await.unwrap().into_inner();
+        let (id, secret) = (reply.actor_id, reply.actor_secret);
+        for (mut bad, field) in [
             (chunk(id, 0, f32::NAN, 0.0), "segments[0].rewards[0]"),
             (chunk(id, 0, 1.0, 2.0), "segments[0].actions[0]"),
             (chunk(id, 0, f32::INFINITY, 0.0), "segments[0].rewards[0]"),
         ] {
+            bad.actor_secret = secret.clone();
             let stream = tokio_stream_once(bad);
             let mut acks = c.ingest(stream).await.unwrap().into_inner();
             let e = acks.message().await.unwrap_err();
@@ -210,6 +212,7 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         }
         // A wrong-length observation.
         let mut bad = chunk(id, 0, 1.0, 0.0);
+        bad.actor_secret = secret.clone();
         bad.segments[0].next_obs.push(0.0);
         let mut acks = c.ingest(tokio_stream_once(bad)).await.unwrap().into_inner();
         let e = acks.message().await.unwrap_err();

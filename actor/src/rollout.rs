@@ -275,6 +275,8 @@ pub fn eval(
             version_env_step: policy.version_env_step,
             episodes: c.episodes,
             returns,
+            // The link adds the secret registration answered.
+            ..Default::default()
         })?;
         sum.episodes += 1;
         sum.last_version = policy.version;

@@ -249,6 +249,27 @@ pub struct DistributedConfig {
     /// Seconds the learner waits, once the budget is spent, for an evaluation of the
     /// final weights before it stops (0: stop at once).
     pub wait_final_eval: u64,
+    /// Most environments one actor may register (at most 65536: a replay stream key
+    /// holds the env index in 16 bits).
+    pub max_envs_per_actor: u32,
+    /// Most agent steps, all segments together, in one transition chunk (at least
+    /// `chunk_steps`; an actor sends `chunk_steps` x its envs).
+    pub max_chunk_steps: u64,
+    /// Most segments in one transition chunk.
+    pub max_chunk_segments: u64,
+    /// Largest magnitude an observation or reward may have; larger values (and NaN or
+    /// infinities) are refused.
+    pub max_abs_value: f64,
+    /// Most returns in one evaluation report.
+    pub max_eval_returns: u64,
+    /// Largest message the learner decodes, in bytes (one limit for every RPC; a chunk
+    /// is the largest message there is).
+    pub max_message_bytes: u64,
+    /// Longest string (the task name) a request may hold, in bytes.
+    pub max_string_bytes: u64,
+    /// Seconds the learner waits, once it stops, for its clients to close their
+    /// streams before it closes them itself.
+    pub shutdown_grace: u64,
 }
 
 /// Where replay batches are sampled (`system.replay_sampling`).
@@ -340,6 +361,14 @@ impl Default for DistributedConfig {
             chunk_steps: 50,
             window: 4,
             wait_final_eval: 0,
+            max_envs_per_actor: 1024,
+            max_chunk_steps: 1 << 16,
+            max_chunk_segments: 8192,
+            max_abs_value: 1e6,
+            max_eval_returns: 1000,
+            max_message_bytes: 64 << 20,
+            max_string_bytes: 256,
+            shutdown_grace: 3,
         }
     }
 }
@@ -583,10 +612,34 @@ impl Config {
             ("distributed.publish_every_updates", n.publish_every_updates),
             ("distributed.chunk_steps", n.chunk_steps as u64),
             ("distributed.window", n.window as u64),
+            ("distributed.max_envs_per_actor", n.max_envs_per_actor as u64),
+            ("distributed.max_chunk_steps", n.max_chunk_steps),
+            ("distributed.max_chunk_segments", n.max_chunk_segments),
+            ("distributed.max_eval_returns", n.max_eval_returns),
+            ("distributed.max_message_bytes", n.max_message_bytes),
+            ("distributed.max_string_bytes", n.max_string_bytes),
         ] {
             if v == 0 {
                 return bad(key, "must be at least 1".into());
             }
+        }
+        if n.max_envs_per_actor > 1 << 16 {
+            return bad(
+                "distributed.max_envs_per_actor",
+                format!("must be at most 65536, got {}", n.max_envs_per_actor),
+            );
+        }
+        if n.max_chunk_steps < n.chunk_steps as u64 {
+            return bad(
+                "distributed.max_chunk_steps",
+                format!("must be at least distributed.chunk_steps ({})", n.chunk_steps),
+            );
+        }
+        if !(n.max_abs_value.is_finite() && n.max_abs_value > 0.0) {
+            return bad(
+                "distributed.max_abs_value",
+                format!("must be a positive finite number, got {}", n.max_abs_value),
+            );
         }
         let d = self.system.device.as_str();
         if !(d == "auto"
@@ -756,6 +809,16 @@ mod tests {
         assert_eq!(back.distributed, c.distributed);
         let e = Config::resolve(None, None, &[set("distributed.window=0")]).unwrap_err();
         assert!(e.to_string().contains("distributed.window"), "{e}");
+        for bad in [
+            "distributed.max_envs_per_actor=65537",
+            "distributed.max_chunk_steps=10",
+            "distributed.max_abs_value=0.0",
+            "distributed.max_message_bytes=0",
+        ] {
+            let e = Config::resolve(None, None, &[set(bad)]).unwrap_err().to_string();
+            let key = bad.split('=').next().unwrap();
+            assert!(e.contains(key), "{bad}: {e}");
+        }
     }
 
     #[test]

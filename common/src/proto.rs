@@ -10,8 +10,9 @@ pub mod v1 {
 
 pub use v1::*;
 
-/// The protocol version a learner speaks and an actor must state when it registers.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// The protocol version a learner speaks and an actor must state when it registers
+/// (2: actor secrets, see the proto's header).
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest message either side accepts or sends: dog-size weights (a few MiB of
 /// safetensors at latent 1024) and chunks of many K-env steps fit with room to spare.

@@ -17,6 +17,7 @@ use iqrl_common::proto::{
 use iqrl_common::{Config, TaskSpec};
 use iqrl_learner::rate_limit::RateLimiter;
 use iqrl_learner::replay::ReplayBuffer;
+use iqrl_learner::service::identity::ActorKeys;
 use iqrl_learner::service::learner_loop::Backend;
 use iqrl_learner::service::state::{ActorRecord, ServiceState};
 use iqrl_learner::service::{self, Security, Settings};
@@ -163,6 +164,7 @@ fn request(role: Role, actor_id: u64, next_seq: u64) -> RegisterRequest {
         num_envs: 1,
         actor_id,
         next_seq,
+        actor_secret: Vec::new(),
     }
 }
 
@@ -170,11 +172,30 @@ async fn register(c: &mut LearnerClient<Channel>, req: RegisterRequest) -> Regis
     c.register(req).await.unwrap().into_inner()
 }
 
+/// An actor as the learner knows it: its id and the secret registration answered.
+#[derive(Clone)]
+struct Who {
+    id: u64,
+    secret: Vec<u8>,
+}
+
+impl Who {
+    fn of(reply: &RegisterReply) -> Self {
+        Self { id: reply.actor_id, secret: reply.actor_secret.clone() }
+    }
+
+    /// Its re-registration stating `next_seq`.
+    fn again(&self, role: Role, next_seq: u64) -> RegisterRequest {
+        RegisterRequest { actor_secret: self.secret.clone(), ..request(role, self.id, next_seq) }
+    }
+}
+
 /// A chunk of `steps` agent steps of env 0, starting an episode when `reset`, ending it
 /// (time limit) at its last step when `end`.
-fn chunk(actor_id: u64, seq: u64, steps: usize, reset: bool, end: bool) -> TransitionChunk {
+fn chunk(who: &Who, seq: u64, steps: usize, reset: bool, end: bool) -> TransitionChunk {
     TransitionChunk {
-        actor_id,
+        actor_id: who.id,
+        actor_secret: who.secret.clone(),
         seq,
         weights_version: 0,
         segments: vec![EnvSegment {
@@ -229,14 +250,15 @@ impl Stream {
 async fn a_resent_chunk_is_acknowledged_not_stored_and_a_gap_is_refused() {
     let learner = Learner::start(Limits::default(), None).await;
     let mut c = learner.client().await;
-    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    let id = me.id;
     let mut s = Stream::open(&mut c).await;
-    assert_eq!(s.acked(chunk(id, 0, 3, true, false)).await, 0);
+    assert_eq!(s.acked(chunk(&me, 0, 3, true, false)).await, 0);
     // A resend after a reconnect: answered with the same ack, dropped.
-    assert_eq!(s.acked(chunk(id, 0, 3, true, false)).await, 0);
-    assert_eq!(s.acked(chunk(id, 1, 2, false, false)).await, 1);
+    assert_eq!(s.acked(chunk(&me, 0, 3, true, false)).await, 0);
+    assert_eq!(s.acked(chunk(&me, 1, 2, false, false)).await, 1);
     // Chunk 2 never came: chunk 3 is refused, naming the expected number.
-    s.send(chunk(id, 3, 2, false, false)).await;
+    s.send(chunk(&me, 3, 2, false, false)).await;
     let e = s.next().await.unwrap_err();
     assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
     assert!(e.message().starts_with("seq: expected 2"), "{}", e.message());
@@ -248,23 +270,27 @@ async fn a_resent_chunk_is_acknowledged_not_stored_and_a_gap_is_refused() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn after_lost_continuity_steps_are_dropped_until_the_next_reset() {
     // A learner restarted from a checkpoint holding all of actor 1's chunks before 5.
-    let mut resumed = ServiceState { next_actor_id: 2, ..Default::default() };
+    let mut resumed = ServiceState { next_actor_id: 2, ..ServiceState::new_run() };
     resumed.actors.insert(1, ActorRecord { num_envs: 1, next_seq: 5, ..Default::default() });
+    // The secret the learner answered before its restart.
+    let me =
+        Who { id: 1, secret: ActorKeys::from_hex(&resumed.actor_key).unwrap().secret(1, false) };
     let learner = Learner::start(Limits::default(), Some(resumed)).await;
     let mut c = learner.client().await;
-    let reply = register(&mut c, request(Role::Train, 1, 5)).await;
+    let reply = register(&mut c, me.again(Role::Train, 5)).await;
     assert_eq!((reply.actor_id, reply.next_seq), (1, 5));
+    assert_eq!(reply.actor_secret, me.secret, "the resumed learner answers the same secret");
     let mut s = Stream::open(&mut c).await;
     // The rest of the episode that was open before the restart: acknowledged, dropped.
-    assert_eq!(s.acked(chunk(1, 5, 3, false, false)).await, 5);
+    assert_eq!(s.acked(chunk(&me, 5, 3, false, false)).await, 5);
     // A new episode is stored again.
-    assert_eq!(s.acked(chunk(1, 6, 2, true, false)).await, 6);
+    assert_eq!(s.acked(chunk(&me, 6, 2, true, false)).await, 6);
     // The actor comes back stating chunks 7 and 8 acknowledged, which this learner never
     // stored (as after a resume from an older checkpoint): its open episode loses
     // continuity too, until its next reset.
-    assert_eq!(register(&mut c, request(Role::Train, 1, 9)).await.next_seq, 9);
-    assert_eq!(s.acked(chunk(1, 9, 4, false, true)).await, 9);
-    assert_eq!(s.acked(chunk(1, 10, 2, true, false)).await, 10);
+    assert_eq!(register(&mut c, me.again(Role::Train, 9)).await.next_seq, 9);
+    assert_eq!(s.acked(chunk(&me, 9, 4, false, true)).await, 9);
+    assert_eq!(s.acked(chunk(&me, 10, 2, true, false)).await, 10);
     s.close().await;
     let st = learner.finish().await;
     assert_eq!((st.dropped_transitions, st.agent_steps), (7, 4), "{st:?}");
@@ -275,28 +301,34 @@ async fn after_lost_continuity_steps_are_dropped_until_the_next_reset() {
 async fn roles_and_registrations_are_enforced() {
     let learner = Learner::start(Limits::default(), None).await;
     let mut c = learner.client().await;
-    // An evaluator sends no transitions.
-    let eval = register(&mut c, request(Role::Eval, 0, 0)).await.actor_id;
+    // An evaluator sends no transitions: its secret is not one of the train role.
+    let eval_who = Who::of(&register(&mut c, request(Role::Eval, 0, 0)).await);
+    let eval = eval_who.id;
     let mut s = Stream::open(&mut c).await;
-    s.send(chunk(eval, 0, 2, true, false)).await;
+    s.send(chunk(&eval_who, 0, 2, true, false)).await;
     let e = s.next().await.unwrap_err();
-    assert_eq!(e.code(), Code::FailedPrecondition);
-    assert!(e.message().contains("eval role"), "{}", e.message());
+    assert_eq!(e.code(), Code::PermissionDenied);
+    assert!(e.message().contains("train role"), "{}", e.message());
     // An id this learner never handed out.
     let mut s = Stream::open(&mut c).await;
-    s.send(chunk(99, 0, 2, true, false)).await;
+    s.send(chunk(&Who { id: 99, ..eval_who.clone() }, 0, 2, true, false)).await;
     let e = s.next().await.unwrap_err();
-    assert_eq!(e.code(), Code::FailedPrecondition);
-    assert!(e.message().starts_with("actor_id: 99 is not registered"), "{}", e.message());
+    assert_eq!(e.code(), Code::PermissionDenied);
+    assert!(
+        e.message().starts_with("actor_secret: not the secret of actor_id 99"),
+        "{}",
+        e.message()
+    );
     // A train actor that comes back with another number of envs.
-    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
-    let e = c.register(RegisterRequest { num_envs: 3, ..request(Role::Train, id, 0) }).await;
+    let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    let id = me.id;
+    let e = c.register(RegisterRequest { num_envs: 3, ..me.again(Role::Train, 0) }).await;
     let e = e.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().starts_with("num_envs"), "{}", e.message());
     // An env index beyond what it registered.
     let mut s = Stream::open(&mut c).await;
-    let mut bad = chunk(id, 0, 2, true, false);
+    let mut bad = chunk(&me, 0, 2, true, false);
     bad.segments[0].env_index = 1;
     s.send(bad).await;
     let e = s.next().await.unwrap_err();
@@ -321,15 +353,16 @@ async fn the_budget_ends_storing_publishes_final_weights_and_ends_the_run() {
     };
     let learner = Learner::start(limits, None).await;
     let mut c = learner.client().await;
-    let mut weights = c.weights(WeightsRequest { actor_id: 0 }).await.unwrap().into_inner();
-    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    let req = WeightsRequest { actor_id: me.id, actor_secret: me.secret.clone() };
+    let mut weights = c.weights(req).await.unwrap().into_inner();
     let mut s = Stream::open(&mut c).await;
-    s.send(chunk(id, 0, 10, true, true)).await;
+    s.send(chunk(&me, 0, 10, true, true)).await;
     let ack = s.next().await.unwrap().unwrap();
     let counters = ack.counters.unwrap();
     assert!(counters.done && counters.learning_started, "{counters:?}");
     // Past the budget a chunk is neither stored nor acknowledged: the stream closes.
-    s.send(chunk(id, 1, 5, true, false)).await;
+    s.send(chunk(&me, 1, 5, true, false)).await;
     assert!(s.next().await.unwrap().is_none());
     // The last weights are final, made after the owed updates.
     let mut last = None;
@@ -357,13 +390,13 @@ async fn the_rate_limiter_holds_acks_until_updates_catch_up() {
     // UTD 1 from the first step; actors may lead by 2 agent steps; no update allowed yet.
     let learner = Learner::start(Limits { tolerance: 2, ..Default::default() }, None).await;
     let mut c = learner.client().await;
-    let id = register(&mut c, request(Role::Train, 0, 0)).await.actor_id;
+    let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
     let mut s = Stream::open(&mut c).await;
     // Learning starts at the first chunk's steps; the second is 3 steps the learner owes.
-    assert_eq!(s.acked(chunk(id, 0, 3, true, false)).await, 0);
-    assert_eq!(s.acked(chunk(id, 1, 3, false, false)).await, 1);
+    assert_eq!(s.acked(chunk(&me, 0, 3, true, false)).await, 0);
+    assert_eq!(s.acked(chunk(&me, 1, 3, false, false)).await, 1);
     // 3 owed > 2 tolerated: the third chunk waits, unacknowledged.
-    s.send(chunk(id, 2, 3, false, false)).await;
+    s.send(chunk(&me, 2, 3, false, false)).await;
     let held = tokio::time::timeout(Duration::from_millis(600), s.acks.message()).await;
     assert!(held.is_err(), "acknowledged while 3 updates were owed: {held:?}");
     // One update: 2 owed, within the tolerance; the chunk is stored and acknowledged.

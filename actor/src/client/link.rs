@@ -93,7 +93,12 @@ impl Link {
             let mut ob = shared.outbox.lock().expect("not poisoned");
             ob.next_seq = reply.next_seq;
         }
-        shared.request.lock().expect("not poisoned").actor_id = reply.actor_id;
+        {
+            // Kept for every later call, across reconnects and learner restarts.
+            let mut r = shared.request.lock().expect("not poisoned");
+            r.actor_id = reply.actor_id;
+            r.actor_secret = reply.actor_secret.clone();
+        }
         if ingest {
             rt.spawn(ingest_loop(shared.clone(), client.clone()));
         }
@@ -114,7 +119,7 @@ impl Link {
         }
         self.check()?;
         chunk.seq = ob.next_seq;
-        chunk.actor_id = self.shared.request.lock().expect("not poisoned").actor_id;
+        (chunk.actor_id, chunk.actor_secret) = self.shared.identity();
         ob.next_seq += 1;
         let seq = chunk.seq;
         ob.pending.push_back(chunk);
@@ -188,8 +193,9 @@ impl Link {
     }
 
     /// Sends an evaluation report (retrying on transport errors, re-registering before
-    /// each new attempt).
-    pub fn report_eval(&self, report: EvalReport) -> Result<()> {
+    /// each new attempt); its actor id and secret are filled in here.
+    pub fn report_eval(&self, mut report: EvalReport) -> Result<()> {
+        (report.actor_id, report.actor_secret) = self.shared.identity();
         let shared = self.shared.clone();
         let mut client = Some(self.client.clone());
         self.rt.as_ref().expect("running").block_on(async move {
@@ -217,6 +223,14 @@ impl Drop for Link {
         if let Some(rt) = self.rt.take() {
             rt.shutdown_timeout(Duration::from_secs(1));
         }
+    }
+}
+
+impl Shared {
+    /// The actor id and secret registration answered.
+    fn identity(&self) -> (u64, Vec<u8>) {
+        let r = self.request.lock().expect("not poisoned");
+        (r.actor_id, r.actor_secret.clone())
     }
 }
 
@@ -382,9 +396,10 @@ async fn weights_loop(shared: Arc<Shared>, first: Client) {
     let mut client = first;
     let mut backoff = Backoff::to_learner();
     while !shared.stop.load(Ordering::SeqCst) {
-        let actor_id = shared.request.lock().expect("not poisoned").actor_id;
+        let (actor_id, actor_secret) = shared.identity();
         let r = async {
-            let mut s = client.weights(WeightsRequest { actor_id }).await?.into_inner();
+            let req = WeightsRequest { actor_id, actor_secret };
+            let mut s = client.weights(req).await?.into_inner();
             while let Some(u) = s.message().await? {
                 backoff.reset();
                 if let Some(c) = u.counters {

@@ -52,7 +52,9 @@ impl Backoff {
     }
 }
 
-/// Whether retrying cannot help.
+/// Whether retrying cannot help: the learner refused what was sent (a malformed or
+/// oversized request, a wrong secret or token), as opposed to not answering or
+/// shutting down (UNAVAILABLE), which a resend after a reconnect may get past.
 pub fn is_permanent(s: &Status) -> bool {
     matches!(
         s.code(),
@@ -60,6 +62,7 @@ pub fn is_permanent(s: &Status) -> bool {
             | Code::FailedPrecondition
             | Code::Unauthenticated
             | Code::PermissionDenied
+            | Code::ResourceExhausted
             | Code::Unimplemented
     )
 }

@@ -247,6 +247,16 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// Whether [`Self::push`] to `stream` works after `allocs` more slots are written:
+    /// the stream has an open episode whose latest observation is not overwritten by
+    /// then. The learner asks before it stores a chunk, so that a chunk is stored whole.
+    pub fn can_continue(&self, stream: u64, allocs: u64) -> bool {
+        self.streams.get(&stream).is_some_and(|st| {
+            self.stamp[st.current] == st.current_stamp
+                && st.current_stamp + self.capacity as u64 > self.written + allocs
+        })
+    }
+
     /// Appends one transition to `stream`: the action taken from its latest observation,
     /// the reward, the next observation and how the episode ended (if it did). After an
     /// end the stream needs [`Self::begin_episode`] again.

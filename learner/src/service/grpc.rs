@@ -1,7 +1,8 @@
 //! The `iqrl.v1.Learner` service: a plain struct holding the channel to the learner
 //! thread and the published weights, implementing the generated trait. Each handler
-//! validates what it can on its own (dims, finiteness, bounds) and then asks the
-//! learner thread, which alone owns the replay buffer and the counters.
+//! first checks the caller's actor secret ([`super::identity`]), then validates what it
+//! can on its own (sizes against the limits, dims, finiteness, bounds) and only then
+//! asks the learner thread, which alone owns the replay buffer and the counters.
 
 use std::pin::Pin;
 use std::sync::{mpsc, Arc};
@@ -17,8 +18,9 @@ use tonic::{Request, Response, Status, Streaming};
 
 use iqrl_common::TaskSpec;
 
+use super::identity::ActorKeys;
 use super::state::{Command, Published};
-use super::validate;
+use super::validate::{self, Limits};
 
 /// Writes one evaluation row: `(env_step, columns)`.
 pub type EvalSink = Arc<dyn Fn(u64, &[(&str, f64)]) + Send + Sync>;
@@ -32,6 +34,17 @@ pub struct LearnerService {
     eval_sink: EvalSink,
     /// Envs per registered actor id, for validating chunks without the thread.
     envs: Arc<std::sync::Mutex<std::collections::HashMap<u64, usize>>>,
+    guards: Arc<Guards>,
+}
+
+/// What the handlers check callers against, and when they stop.
+pub struct Guards {
+    /// Actor secrets.
+    pub keys: ActorKeys,
+    /// Sizes of requests.
+    pub limits: Limits,
+    /// Turns true when the service stops: streams close even when clients keep them open.
+    pub closing: watch::Receiver<bool>,
 }
 
 impl LearnerService {
@@ -41,8 +54,29 @@ impl LearnerService {
         published: watch::Receiver<Published>,
         shape: TaskSpec,
         eval_sink: EvalSink,
+        guards: Guards,
     ) -> Self {
-        Self { cmd, published, shape: Arc::new(shape), eval_sink, envs: Default::default() }
+        let (shape, guards) = (Arc::new(shape), Arc::new(guards));
+        Self { cmd, published, shape, eval_sink, envs: Default::default(), guards }
+    }
+
+    /// The limits requests are checked against.
+    pub fn limits(&self) -> &Limits {
+        &self.guards.limits
+    }
+
+    /// The checks of a chunk before the thread sees it: the sender's secret, then its
+    /// registration, then every size and number.
+    fn check_chunk(&self, chunk: &TransitionChunk) -> Result<(), Status> {
+        let id = chunk.actor_id;
+        self.guards.keys.check("Ingest", id, false, &chunk.actor_secret)?;
+        let envs = self.envs.lock().expect("not poisoned").get(&id).copied();
+        let Some(n) = envs else {
+            return Err(Status::failed_precondition(format!(
+                "actor_id: {id} is not registered with this learner; call Register first"
+            )));
+        };
+        validate::chunk(chunk, &self.shape, n, &self.guards.limits)
     }
 
     async fn ask<T>(&self, make: impl FnOnce(oneshot::Sender<T>) -> Command) -> Result<T, Status> {
@@ -79,9 +113,12 @@ impl Learner for LearnerService {
         request: Request<RegisterRequest>,
     ) -> Result<Response<RegisterReply>, Status> {
         let req = request.into_inner();
-        validate::registration(&req, &self.shape)?;
+        validate::registration(&req, &self.shape, &self.guards.limits)?;
         let eval = req.role == Role::Eval as i32;
-        let reply = self
+        if req.actor_id != 0 {
+            self.guards.keys.check("Register", req.actor_id, eval, &req.actor_secret)?;
+        }
+        let mut reply = self
             .ask(|reply| Command::Register {
                 eval,
                 num_envs: req.num_envs,
@@ -90,6 +127,7 @@ impl Learner for LearnerService {
                 reply,
             })
             .await??;
+        reply.actor_secret = self.guards.keys.secret(reply.actor_id, eval);
         self.envs.lock().expect("not poisoned").insert(reply.actor_id, req.num_envs as usize);
         Ok(Response::new(reply))
     }
@@ -102,10 +140,16 @@ impl Learner for LearnerService {
     ) -> Result<Response<Self::IngestStream>, Status> {
         let mut inbound = request.into_inner();
         let this = self.clone();
+        let mut closing = self.guards.closing.clone();
         let (tx, rx) = tokio::sync::mpsc::channel::<Result<Ack, Status>>(16);
         tokio::spawn(async move {
             loop {
-                let chunk = match inbound.message().await {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    // Stopping: end the stream even if the client keeps it open idle.
+                    _ = closing.wait_for(|c| *c) => break,
+                };
+                let chunk = match next {
                     Ok(Some(c)) => c,
                     Ok(None) => break,
                     Err(e) => {
@@ -113,15 +157,7 @@ impl Learner for LearnerService {
                         break;
                     }
                 };
-                let envs = this.envs.lock().expect("not poisoned").get(&chunk.actor_id).copied();
-                let checked = match envs {
-                    None => Err(Status::failed_precondition(format!(
-                        "actor_id: {} is not registered with this learner; call Register first",
-                        chunk.actor_id
-                    ))),
-                    Some(n) => validate::chunk(&chunk, &this.shape, n),
-                };
-                let answer = match checked {
+                let answer = match this.check_chunk(&chunk) {
                     Err(s) => Err(s),
                     Ok(()) => match this.ask(|reply| Command::Insert { chunk, reply }).await {
                         Ok(r) => r,
@@ -152,9 +188,12 @@ impl Learner for LearnerService {
 
     async fn weights(
         &self,
-        _request: Request<WeightsRequest>,
+        request: Request<WeightsRequest>,
     ) -> Result<Response<Self::WeightsStream>, Status> {
+        let req = request.into_inner();
+        self.guards.keys.check_any("Weights", req.actor_id, &req.actor_secret)?;
         let mut rx = self.published.clone();
+        let mut closing = self.guards.closing.clone();
         let stream = async_stream_from(move |tx| async move {
             let mut sent_version = 0;
             loop {
@@ -167,8 +206,9 @@ impl Learner for LearnerService {
                 if tx.send(Ok(update)).await.is_err() {
                     return;
                 }
-                if rx.changed().await.is_err() {
-                    return;
+                tokio::select! {
+                    r = rx.changed() => if r.is_err() { return },
+                    _ = closing.wait_for(|c| *c) => return,
                 }
             }
         });
@@ -180,6 +220,11 @@ impl Learner for LearnerService {
         request: Request<EvalReport>,
     ) -> Result<Response<EvalReply>, Status> {
         let r = request.into_inner();
+        self.guards.keys.check("ReportEval", r.actor_id, true, &r.actor_secret)?;
+        let most = self.guards.limits.eval_returns;
+        if r.returns.len() as u64 > most {
+            return Err(validate::over("returns", r.returns.len(), most, "max_eval_returns"));
+        }
         if r.returns.is_empty() {
             return Err(Status::invalid_argument("returns: empty; send at least one episode"));
         }

@@ -97,7 +97,11 @@ impl<B: Backend> LearnerLoop<B> {
         publish: watch::Sender<Published>,
         train_log: Option<TrainLog>,
     ) -> Self {
-        let st = resumed.unwrap_or(ServiceState { next_actor_id: 1, ..Default::default() });
+        let mut st = resumed.unwrap_or_else(ServiceState::new_run);
+        if st.actor_key.is_empty() {
+            // A state saved before actors had secrets.
+            st.actor_key = super::identity::ActorKeys::generate_hex();
+        }
         let last_ckpt_episodes = st.episodes;
         Self {
             backend,
@@ -258,17 +262,24 @@ impl<B: Backend> LearnerLoop<B> {
         actor_id: u64,
         next_seq: u64,
     ) -> Result<RegisterReply, Status> {
-        let id = if actor_id == 0 {
-            let id = self.st.next_actor_id;
-            self.st.next_actor_id += 1;
-            id
-        } else {
-            // A reconnect, possibly to a learner resumed from a checkpoint that never
-            // saw this id; ids above the counter are reserved so they are not reused.
-            self.st.next_actor_id = self.st.next_actor_id.max(actor_id + 1);
-            actor_id
-        };
+        // The handler has checked a known id's secret: it was handed out by this run.
+        let id = if actor_id == 0 { self.st.next_actor_id } else { actor_id };
+        if id >= super::identity::MAX_ACTOR_ID {
+            return Err(Status::resource_exhausted(
+                "actor_id: this run has no id left to hand out",
+            ));
+        }
+        // A reconnect may come to a learner resumed from a checkpoint that never saw
+        // this id: ids up to it are reserved so they are not handed out again.
+        self.st.next_actor_id = self.st.next_actor_id.max(id + 1);
+        let fresh = !self.st.actors.contains_key(&id);
         let rec = self.st.actors.entry(id).or_default();
+        if !fresh && rec.eval != eval {
+            return Err(Status::permission_denied(format!(
+                "role: actor {id} registered in the {} role and keeps it",
+                if rec.eval { "eval" } else { "train" }
+            )));
+        }
         if rec.num_envs != 0 && rec.num_envs != num_envs {
             return Err(Status::invalid_argument(format!(
                 "num_envs: actor {id} registered {} envs before, now {num_envs}",
@@ -329,11 +340,12 @@ impl<B: Backend> LearnerLoop<B> {
         if self.done() {
             return Ok(None);
         }
+        self.plan_whole(&chunk)?;
         let mut stored = 0u64;
         let mut episodes = 0u64;
         for s in &chunk.segments {
             let key = (id, s.env_index);
-            let stream = (id << 16) | s.env_index as u64;
+            let stream = stream_key(id, s.env_index);
             if !s.reset_obs.is_empty() {
                 self.backend.replay().begin_episode(stream, &s.reset_obs).map_err(internal)?;
                 self.open.insert(key, true);
@@ -394,6 +406,44 @@ impl<B: Backend> LearnerLoop<B> {
         Ok(Some((acked, self.counters())))
     }
 
+    /// Makes sure that storing `chunk` cannot fail half-way: its slots fit the replay,
+    /// and a stream it continues still holds its latest observation after the chunk's
+    /// writes (otherwise that stream has lost continuity, as after a restart, and its
+    /// steps are dropped until its next reset). Refuses before anything is stored.
+    fn plan_whole(&mut self, chunk: &TransitionChunk) -> Result<(), Status> {
+        let allocs: u64 = chunk
+            .segments
+            .iter()
+            .map(|s| s.rewards.len() as u64 + u64::from(!s.reset_obs.is_empty()))
+            .sum();
+        let capacity = self.backend.replay().capacity() as u64;
+        if allocs >= capacity {
+            return Err(Status::resource_exhausted(format!(
+                "segments: {allocs} steps and resets are more than the replay holds \
+                 ({capacity}, td3.buffer_size)"
+            )));
+        }
+        let mut seen = std::collections::HashSet::new();
+        for s in &chunk.segments {
+            let key = (chunk.actor_id, s.env_index);
+            let first = seen.insert(key);
+            if first
+                && s.reset_obs.is_empty()
+                && self.open.get(&key).copied().unwrap_or(false)
+                && !self.backend.replay().can_continue(stream_key(key.0, key.1), allocs)
+            {
+                tracing::warn!(
+                    actor = key.0,
+                    env = key.1,
+                    "an open episode's last observation left the replay: dropping its steps \
+                     until the next reset"
+                );
+                self.open.insert(key, false);
+            }
+        }
+        Ok(())
+    }
+
     fn publish_weights(&mut self) -> crate::Result<()> {
         let w = self.backend.acting_weights()?;
         self.st.weights_version += 1;
@@ -431,8 +481,11 @@ impl<B: Backend> LearnerLoop<B> {
         self.last_status = Instant::now();
         let Some(path) = &self.s.status_path else { return };
         let c = self.counters();
+        let mut state = serde_json::to_value(&self.st).expect("service state serialises");
+        // The key proves actor identities; status.json is for anyone who reads the run.
+        state.as_object_mut().map(|o| o.remove("actor_key"));
         let v = serde_json::json!({
-            "state": &self.st,
+            "state": state,
             "learning_started": c.learning_started,
             "done": c.done,
             "noise_std": c.noise_std,
@@ -443,6 +496,13 @@ impl<B: Backend> LearnerLoop<B> {
             tracing::warn!(path = %path.display(), "cannot write status file");
         }
     }
+}
+
+/// The replay stream of env `env` of actor `id`: distinct for every pair, as ids stay
+/// below 2^48 ([`super::identity::MAX_ACTOR_ID`]) and env indices below 2^16
+/// (`distributed.max_envs_per_actor`).
+fn stream_key(id: u64, env: u32) -> u64 {
+    (id << 16) | u64::from(env)
 }
 
 fn internal(e: crate::LearnerError) -> Status {

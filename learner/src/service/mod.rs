@@ -7,15 +7,19 @@
 //!   publishes weights, checkpoints.
 //! - [`state`]: its counters (saved in checkpoints), what it publishes, its commands.
 //! - [`grpc`]: the handlers (register, ingest, weights, evaluation reports).
-//! - [`validate`]: what is refused, with which status, naming which field.
+//! - [`identity`]: the secret each actor gets at registration, and its check.
+//! - [`validate`]: what is refused, with which status, naming which field, and the
+//!   size limits.
 //! - [`backend`]: the [`learner_loop::Backend`]s: the real agent and replay buffer, and
 //!   a replay buffer alone.
 //!
 //! [`serve`] puts the handlers, the standard `grpc.health.v1` service, the bearer-token
-//! check and TLS on a bound listener until a shutdown future resolves.
+//! check and TLS on a bound listener until a shutdown future resolves; [`run`] gives
+//! clients [`Settings::shutdown_grace`] to close their streams after that.
 
 pub mod backend;
 pub mod grpc;
+pub mod identity;
 pub mod learner_loop;
 pub mod state;
 pub mod validate;
@@ -34,9 +38,11 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Status};
 
-pub use self::grpc::LearnerService;
+pub use self::grpc::{Guards, LearnerService};
+use self::identity::ActorKeys;
 use self::learner_loop::{Backend, LearnerLoop, LoopSettings, TrainLog};
 use self::state::{Command, Published, ServiceState};
+pub use self::validate::Limits;
 use crate::error::{LearnerError, Result};
 use crate::metrics::RunLogger;
 use crate::rate_limit::RateLimiter;
@@ -55,6 +61,11 @@ pub struct Settings {
     /// Once the budget is spent and the last update done, wait up to this long for an
     /// evaluation of the final weights before stopping.
     pub wait_final_eval: Duration,
+    /// Sizes requests may have.
+    pub limits: Limits,
+    /// Once stopping, how long clients have to close their streams before the server
+    /// drops them.
+    pub shutdown_grace: Duration,
 }
 
 impl Settings {
@@ -102,6 +113,8 @@ impl Settings {
             security,
             run,
             wait_final_eval: Duration::from_secs(d.wait_final_eval),
+            limits: Limits::from_config(d),
+            shutdown_grace: Duration::from_secs(d.shutdown_grace),
         }
     }
 }
@@ -111,7 +124,9 @@ impl Settings {
 /// the counters of a checkpoint), serves the handlers beside the health service, and at
 /// the end stops the loop, which writes a final checkpoint; returns the loop's final
 /// counters. The run is done once the budget is spent, every owed update is done and,
-/// within [`Settings::wait_final_eval`], the final weights have been evaluated.
+/// within [`Settings::wait_final_eval`], the final weights have been evaluated. Once
+/// stopping, open streams are ended and connections still open after
+/// [`Settings::shutdown_grace`] are dropped, whatever clients do.
 pub async fn run<B: Backend>(
     listener: tokio::net::TcpListener,
     settings: Settings,
@@ -119,7 +134,8 @@ pub async fn run<B: Backend>(
     resumed: Option<ServiceState>,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<ServiceState> {
-    let Settings { spec, learner_loop, security, run, wait_final_eval } = settings;
+    let Settings { spec, learner_loop, security, run, wait_final_eval, limits, shutdown_grace } =
+        settings;
     let logger = run.as_ref().map(RunLogger::new).transpose()?.map(Arc::new);
     let reported_version = Arc::new(AtomicU64::new(0));
     let eval_sink: grpc::EvalSink = {
@@ -143,11 +159,14 @@ pub async fn run<B: Backend>(
     let (pub_tx, pub_rx) = watch::channel(Published::default());
     let (cmd_tx, cmd_rx) = mpsc::channel::<Command>();
     let the_loop = LearnerLoop::new(backend, learner_loop, resumed, pub_tx, train_log);
+    let keys = ActorKeys::from_hex(&the_loop.state().actor_key)?;
+    let (closing_tx, closing) = watch::channel(false);
     let loop_thread = std::thread::Builder::new()
         .name("learner".into())
         .spawn(move || the_loop.run(cmd_rx))
         .map_err(|e| LearnerError::Service(format!("starting the learner thread: {e}")))?;
-    let service = LearnerService::new(cmd_tx.clone(), pub_rx.clone(), spec, eval_sink);
+    let guards = Guards { keys, limits, closing: closing.clone() };
+    let service = LearnerService::new(cmd_tx.clone(), pub_rx.clone(), spec, eval_sink, guards);
     let stop = async move {
         tokio::select! {
             _ = shutdown => {},
@@ -158,9 +177,21 @@ pub async fn run<B: Backend>(
         // The loop refuses what waits, checkpoints and exits; that closes the weights
         // and ingest streams so the server can finish.
         let _ = cmd_tx.send(Command::Shutdown);
+        let _ = closing_tx.send(true);
+    };
+    let grace = async move {
+        let mut closing = closing;
+        let _ = closing.wait_for(|c| *c).await;
+        tokio::time::sleep(shutdown_grace).await;
     };
     tracing::info!(tls = security.tls.is_some(), token = security.token.is_some(), "serving");
-    let served = serve(listener, service, &security, stop).await;
+    let served = tokio::select! {
+        r = serve(listener, service, &security, stop) => r,
+        _ = grace => {
+            tracing::warn!(grace_s = shutdown_grace.as_secs_f64(), "connections still open: dropping them");
+            Ok(())
+        }
+    };
     let state = tokio::task::spawn_blocking(move || loop_thread.join())
         .await
         .map_err(|e| LearnerError::Service(format!("joining the learner thread: {e}")))?
@@ -261,8 +292,9 @@ pub async fn serve(
     let check = TokenCheck::new(security.token.as_deref());
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
+    let most = service.limits().message_bytes;
     let learner = LearnerServer::new(service)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(most)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let mut builder = Server::builder()
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(10)))

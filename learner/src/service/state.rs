@@ -36,6 +36,21 @@ pub struct ServiceState {
     /// Per actor: the next sequence number to store, transitions stored, the newest
     /// weights version its chunks were acted with.
     pub actors: BTreeMap<u64, ActorRecord>,
+    /// The key actor secrets derive from (hex, [`super::identity`]); drawn when the run
+    /// starts, never written to `status.json`.
+    #[serde(default)]
+    pub actor_key: String,
+}
+
+impl ServiceState {
+    /// The state of a new run: no actor yet, ids from 1, a fresh actor key.
+    pub fn new_run() -> Self {
+        Self {
+            next_actor_id: 1,
+            actor_key: super::identity::ActorKeys::generate_hex(),
+            ..Default::default()
+        }
+    }
 }
 
 /// What the learner remembers of one actor.

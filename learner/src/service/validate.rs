@@ -1,14 +1,87 @@
 //! Checks of what actors send, before anything is stored: a chunk is taken whole or
-//! refused whole, and the refusal names the field (`segments[2].actions[7]`).
+//! refused whole, and the refusal names the field (`segments[2].actions[7]`). Sizes
+//! over a [`Limits`] bound are RESOURCE_EXHAUSTED, naming the field and the setting;
+//! wrong values are INVALID_ARGUMENT. Refusals quote no input at length.
 
+use iqrl_common::config::DistributedConfig;
 use iqrl_common::proto::{RegisterRequest, TransitionChunk, PROTOCOL_VERSION};
 use iqrl_common::TaskSpec;
 use tonic::Status;
 
+/// The bounds of what one request may hold (the `distributed.max_*` settings).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Limits {
+    /// Envs one actor may register.
+    pub envs_per_actor: u32,
+    /// Agent steps in one chunk.
+    pub chunk_steps: u64,
+    /// Segments in one chunk.
+    pub chunk_segments: u64,
+    /// Largest magnitude of an observation or reward.
+    pub abs_value: f32,
+    /// Returns in one evaluation report.
+    pub eval_returns: u64,
+    /// Bytes of one decoded message.
+    pub message_bytes: usize,
+    /// Bytes of one string.
+    pub string_bytes: usize,
+}
+
+impl Limits {
+    /// The limits of a `[distributed]` section.
+    pub fn from_config(d: &DistributedConfig) -> Self {
+        Self {
+            envs_per_actor: d.max_envs_per_actor,
+            chunk_steps: d.max_chunk_steps,
+            chunk_segments: d.max_chunk_segments,
+            abs_value: d.max_abs_value as f32,
+            eval_returns: d.max_eval_returns,
+            message_bytes: usize::try_from(d.max_message_bytes).unwrap_or(usize::MAX),
+            string_bytes: usize::try_from(d.max_string_bytes).unwrap_or(usize::MAX),
+        }
+    }
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self::from_config(&DistributedConfig::default())
+    }
+}
+
+/// RESOURCE_EXHAUSTED: `field` holds `got`, over the `limit` of setting `key`.
+pub fn over(
+    field: &str,
+    got: impl std::fmt::Display,
+    limit: impl std::fmt::Display,
+    key: &str,
+) -> Status {
+    Status::resource_exhausted(format!(
+        "{field}: {got} is over the limit of {limit} (distributed.{key})"
+    ))
+}
+
 /// Refuses a registration that does not match the learner: an unknown protocol version
 /// or another task is FAILED_PRECONDITION (the actor must be changed), wrong sizes are
-/// INVALID_ARGUMENT.
-pub fn registration(req: &RegisterRequest, shape: &TaskSpec) -> Result<(), Status> {
+/// INVALID_ARGUMENT, sizes over the limits RESOURCE_EXHAUSTED.
+pub fn registration(
+    req: &RegisterRequest,
+    shape: &TaskSpec,
+    limits: &Limits,
+) -> Result<(), Status> {
+    if req.task.len() > limits.string_bytes {
+        return Err(over(
+            "task",
+            format!("{} bytes", req.task.len()),
+            limits.string_bytes,
+            "max_string_bytes",
+        ));
+    }
+    if req.num_envs > limits.envs_per_actor {
+        return Err(over("num_envs", req.num_envs, limits.envs_per_actor, "max_envs_per_actor"));
+    }
+    if req.next_seq == u64::MAX {
+        return Err(Status::invalid_argument("next_seq: 2^64-1 leaves no sequence number to send"));
+    }
     if req.protocol_version != PROTOCOL_VERSION {
         return Err(Status::failed_precondition(format!(
             "protocol_version: the learner speaks {PROTOCOL_VERSION}, the actor sent {}; \
@@ -49,13 +122,43 @@ pub fn registration(req: &RegisterRequest, shape: &TaskSpec) -> Result<(), Statu
     Ok(())
 }
 
-/// Checks every number of a chunk: lengths, finiteness, action bounds, and that an
-/// episode end is the last step of its segment. `num_envs` bounds `env_index`.
-pub fn chunk(c: &TransitionChunk, shape: &TaskSpec, num_envs: usize) -> Result<(), Status> {
+/// Checks every number of a chunk: its size against `limits` first (before anything
+/// is read), then lengths, finiteness and magnitudes, action bounds, no empty segment,
+/// and that an episode end is the last step of its segment. `num_envs` bounds
+/// `env_index`.
+pub fn chunk(
+    c: &TransitionChunk,
+    shape: &TaskSpec,
+    num_envs: usize,
+    limits: &Limits,
+) -> Result<(), Status> {
     let bad = |msg: String| Err(Status::invalid_argument(msg));
+    if c.seq == u64::MAX {
+        return bad("seq: 2^64-1 is past the last sequence number".into());
+    }
+    let segments = c.segments.len() as u64;
+    if segments > limits.chunk_segments {
+        return Err(over("segments", segments, limits.chunk_segments, "max_chunk_segments"));
+    }
+    let steps: u64 = c.segments.iter().map(|s| s.rewards.len() as u64).sum();
+    if steps > limits.chunk_steps {
+        return Err(over(
+            "segments",
+            format!("{steps} steps"),
+            limits.chunk_steps,
+            "max_chunk_steps",
+        ));
+    }
     let (od, ad) = (shape.obs_dim, shape.action_dim);
     for (i, s) in c.segments.iter().enumerate() {
         let at = |field: &str| format!("segments[{i}].{field}");
+        if s.rewards.is_empty() {
+            return bad(format!(
+                "{}: empty; a segment holds at least one step (start an episode with the \
+                 segment of its first step)",
+                at("rewards")
+            ));
+        }
         if s.env_index as usize >= num_envs {
             return bad(format!(
                 "{}: {} but the actor registered {num_envs} envs",
@@ -92,6 +195,18 @@ pub fn chunk(c: &TransitionChunk, shape: &TaskSpec, num_envs: usize) -> Result<(
         ] {
             if let Some(j) = xs.iter().position(|x| !x.is_finite()) {
                 return bad(format!("{}[{j}]: {} is not a finite number", at(field), xs[j]));
+            }
+        }
+        let m = limits.abs_value;
+        for (field, xs) in
+            [("reset_obs", &s.reset_obs), ("rewards", &s.rewards), ("next_obs", &s.next_obs)]
+        {
+            if let Some(j) = xs.iter().position(|x| x.abs() > m) {
+                return bad(format!(
+                    "{}[{j}]: {:e} is larger in magnitude than {m:e} (distributed.max_abs_value)",
+                    at(field),
+                    xs[j]
+                ));
             }
         }
         for (j, &a) in s.actions.iter().enumerate() {
@@ -146,7 +261,7 @@ mod tests {
 
     #[test]
     fn good_chunk_passes() {
-        chunk(&good(), &shape(), 1).unwrap();
+        chunk(&good(), &shape(), 1, &Limits::default()).unwrap();
     }
 
     /// A way to spoil a good segment, and the field the refusal must name.
@@ -162,14 +277,37 @@ mod tests {
             (Box::new(|s| s.actions[0] = 1.5), "segments[0].actions[0]"),
             (Box::new(|s| s.env_index = 3), "segments[0].env_index"),
             (Box::new(|s| s.terminated[0] = true), "segments[0].terminated[0]"),
+            (Box::new(|s| s.rewards[1] = 2e6), "segments[0].rewards[1]"),
+            (Box::new(|s| s.reset_obs[0] = -1e7), "segments[0].reset_obs[0]"),
+            (
+                Box::new(|s| {
+                    (s.actions, s.rewards, s.next_obs) = Default::default();
+                    (s.terminated, s.truncated) = Default::default();
+                }),
+                "segments[0].rewards: empty",
+            ),
         ];
         for (break_it, field) in cases {
             let mut c = good();
             break_it(&mut c.segments[0]);
-            let e = chunk(&c, &shape(), 1).unwrap_err();
+            let e = chunk(&c, &shape(), 1, &Limits::default()).unwrap_err();
             assert_eq!(e.code(), tonic::Code::InvalidArgument);
             assert!(e.message().starts_with(field), "{field}: {}", e.message());
         }
+    }
+
+    #[test]
+    fn sizes_over_the_limits_are_resource_exhausted() {
+        let limits = Limits { chunk_steps: 3, chunk_segments: 1, ..Limits::default() };
+        let mut c = good();
+        c.segments.push(c.segments[0].clone());
+        let e = chunk(&c, &shape(), 1, &limits).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("max_chunk_segments"), "{}", e.message());
+        let limits = Limits { chunk_segments: 2, ..limits };
+        let e = chunk(&c, &shape(), 1, &limits).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().starts_with("segments: 4 steps"), "{}", e.message());
     }
 
     #[test]
@@ -183,13 +321,24 @@ mod tests {
             num_envs: 1,
             ..Default::default()
         };
-        registration(&ok, &shape()).unwrap();
-        let e = registration(&RegisterRequest { protocol_version: 9, ..ok.clone() }, &shape());
+        let l = Limits::default();
+        registration(&ok, &shape(), &l).unwrap();
+        let e = registration(&RegisterRequest { protocol_version: 9, ..ok.clone() }, &shape(), &l);
         assert_eq!(e.unwrap_err().code(), tonic::Code::FailedPrecondition);
-        let e = registration(&RegisterRequest { obs_dim: 5, ..ok.clone() }, &shape()).unwrap_err();
+        let e = registration(&RegisterRequest { obs_dim: 5, ..ok.clone() }, &shape(), &l);
+        let e = e.unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
         assert!(e.message().starts_with("obs_dim"), "{}", e.message());
-        let e = registration(&RegisterRequest { task: "walker-walk".into(), ..ok }, &shape());
+        let e = registration(&RegisterRequest { num_envs: 1025, ..ok.clone() }, &shape(), &l);
+        let e = e.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("max_envs_per_actor"), "{}", e.message());
+        let long = "x".repeat(1 << 20);
+        let e = registration(&RegisterRequest { task: long, ..ok.clone() }, &shape(), &l);
+        let e = e.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().len() < 200, "the refusal does not echo the input");
+        let e = registration(&RegisterRequest { task: "walker-walk".into(), ..ok }, &shape(), &l);
         assert_eq!(e.unwrap_err().code(), tonic::Code::FailedPrecondition);
     }
 }

@@ -100,13 +100,28 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         chaos_reconnect_every: None,
         interrupt: Default::default(),
     };
+    let register_request = |role: Role, envs: usize| RegisterRequest {
+        protocol_version: iqrl_common::proto::PROTOCOL_VERSION,
+        task: a.task.clone(),
+        obs_dim: od as u32,
+        action_dim: ad as u32,
+        action_repeat: cfg.train.action_repeat,
+        role: role as i32,
+        num_envs: envs as u32,
+        ..Default::default()
+    };
     // Weights subscriber: arrival time minus the time the version was made.
     let latencies = Arc::new(Mutex::new(Vec::<f64>::new()));
     {
         let (opts, made, lat) = (opts.clone(), made.clone(), latencies.clone());
+        let subscriber = register_request(Role::Eval, 1);
         rt.spawn(async move {
             let Ok(mut c) = iqrl_actor::client::connect(&opts).await else { return };
-            let Ok(s) = c.weights(WeightsRequest { actor_id: 0 }).await else { return };
+            // The weights stream is for registered actors: this one evaluates nothing.
+            let Ok(r) = c.register(subscriber).await else { return };
+            let r = r.into_inner();
+            let req = WeightsRequest { actor_id: r.actor_id, actor_secret: r.actor_secret };
+            let Ok(s) = c.weights(req).await else { return };
             let mut s = s.into_inner();
             while let Ok(Some(u)) = s.message().await {
                 if u.safetensors.is_empty() {
@@ -124,19 +139,9 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         Arc::new((0..a.actors).map(|_| Default::default()).collect());
     for i in 0..a.actors {
         let (opts, stop, acked) = (opts.clone(), stop.clone(), acked.clone());
-        let (task, envs, steps) = (a.task.clone(), a.envs, a.chunk_steps);
-        let action_repeat = cfg.train.action_repeat;
+        let (envs, steps) = (a.envs, a.chunk_steps);
+        let req = register_request(Role::Train, envs);
         actors.push(std::thread::spawn(move || -> anyhow::Result<u64> {
-            let req = RegisterRequest {
-                protocol_version: iqrl_common::proto::PROTOCOL_VERSION,
-                task,
-                obs_dim: od as u32,
-                action_dim: ad as u32,
-                action_repeat,
-                role: Role::Train as i32,
-                num_envs: envs as u32,
-                ..Default::default()
-            };
             let (link, _) = Link::start(opts, req, true)?;
             let mut t = 0usize;
             while !stop.load(Ordering::Relaxed) {
