@@ -53,7 +53,8 @@ impl Backoff {
 }
 
 /// Whether retrying cannot help: the learner refused what was sent (a malformed or
-/// oversized request, a wrong secret or token), as opposed to not answering or
+/// oversized request: OUT_OF_RANGE is tonic's code for a message over the size
+/// limit; a wrong secret or token), as opposed to not answering or
 /// shutting down (UNAVAILABLE), which a resend after a reconnect may get past.
 pub fn is_permanent(s: &Status) -> bool {
     matches!(
@@ -63,6 +64,7 @@ pub fn is_permanent(s: &Status) -> bool {
             | Code::Unauthenticated
             | Code::PermissionDenied
             | Code::ResourceExhausted
+            | Code::OutOfRange
             | Code::Unimplemented
     )
 }

@@ -153,7 +153,10 @@ impl Learner for LearnerService {
                     Ok(Some(c)) => c,
                     Ok(None) => break,
                     Err(e) => {
+                        // A message over the size limit, or the client went away: tell
+                        // it why (when it still listens).
                         tracing::debug!(error = %e, "ingest stream ended");
+                        let _ = tx.send(Err(e)).await;
                         break;
                     }
                 };
