@@ -183,7 +183,7 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         num_envs: 1,
         ..Default::default()
     };
-    let raw_id = rt.block_on(async {
+    let (raw_id, idle) = rt.block_on(async {
         let mut c = connect(&opts(None)).await.unwrap();
         let e = c.register(good_req.clone()).await.unwrap_err();
         assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
@@ -245,7 +245,9 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
             r.status,
             tonic_health::pb::health_check_response::ServingStatus::Serving as i32
         );
-        id
+        // An ingest stream that a client opens and then leaves idle, open until the end.
+        let idle = c.ingest(tokio_stream::pending::<TransitionChunk>()).await.unwrap().into_inner();
+        (id, idle)
     });
 
     // Nothing of the refused data was stored; the good actor keeps being served.
@@ -259,6 +261,8 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         std::thread::sleep(Duration::from_millis(250));
     };
     assert_eq!(stored_of(&s, raw_id), 0, "{s}");
+    // The key actor secrets derive from stays in the checkpoints, out of status.json.
+    assert!(s["state"].get("actor_key").is_none(), "{s}");
     let stored: u64 = s["state"]["actors"]
         .as_object()
         .unwrap()
@@ -267,9 +271,10 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         .sum();
     assert_eq!(stored, st(&s, "agent_steps"), "{s}");
 
-    // SIGTERM: final checkpoint, streams closed, clean exit.
+    // SIGTERM: final checkpoint, streams closed (the idle one too), clean exit.
     learner.signal(libc::SIGTERM);
     assert!(learner.wait(Duration::from_secs(60)).success(), "{}", learner.log_tail());
+    drop(idle);
     assert!(learner.stderr().contains("SIGTERM"), "{}", learner.log_tail());
     let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
     assert!(run.join("checkpoints").join(latest.trim()).join("state.json").is_file());

@@ -152,6 +152,23 @@ mod tests {
     }
 
     #[test]
+    fn refusals_are_permanent_and_unavailability_is_not() {
+        for code in [
+            Code::InvalidArgument,
+            Code::FailedPrecondition,
+            Code::PermissionDenied,
+            Code::ResourceExhausted,
+            Code::OutOfRange,
+            Code::Unauthenticated,
+        ] {
+            assert!(is_permanent(&Status::new(code, "")), "{code:?}");
+        }
+        for code in [Code::Unavailable, Code::Internal, Code::Cancelled, Code::DeadlineExceeded] {
+            assert!(!is_permanent(&Status::new(code, "")), "{code:?}");
+        }
+    }
+
+    #[test]
     fn retry_stops_at_a_refusal_and_gives_up_after_the_deadline() {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
         let stop = AtomicBool::new(false);
