@@ -112,6 +112,8 @@ pub fn run(a: ActorArgs) -> anyhow::Result<()> {
         num_envs: num_envs as u32,
         actor_id: 0,
         next_seq: 0,
+        // A new actor: registration answers the secret, which the link keeps.
+        actor_secret: Vec::new(),
     };
     let (link, reply) = Link::start(opts, request, a.role == Role::Train)?;
     let cfg = iqrl_common::Config::from_toml_str(&reply.config_toml)
