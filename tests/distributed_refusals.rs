@@ -90,6 +90,8 @@ fn chunk(actor_id: u64, seq: u64, reward: f32, action: f32) -> TransitionChunk {
         actor_id,
         seq,
         weights_version: 0,
+        // Set to the secret registration answered.
+        actor_secret: Vec::new(),
         segments: vec![EnvSegment {
             env_index: 0,
             reset_obs: vec![0.0; obs_dim()],
