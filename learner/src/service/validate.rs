@@ -247,6 +247,7 @@ mod tests {
             actor_id: 1,
             seq: 0,
             weights_version: 0,
+            actor_secret: Vec::new(),
             segments: vec![EnvSegment {
                 env_index: 0,
                 reset_obs: vec![0.0, 1.0],
