@@ -110,6 +110,13 @@ pub fn check_id(what: &str, id: u64) -> Result<(), Status> {
     Ok(())
 }
 
+/// The replay stream of env `env` of actor `id`: distinct for every pair, as ids stay
+/// below [`MAX_ACTOR_ID`] (2^48) and env indices below 2^16
+/// (`distributed.max_envs_per_actor`).
+pub fn stream_key(id: u64, env: u32) -> u64 {
+    (id << 16) | u64::from(env)
+}
+
 fn message(id: u64, eval: bool) -> Vec<u8> {
     let mut m = b"iqrl actor v2 ".to_vec();
     m.push(u8::from(eval));
@@ -145,5 +152,6 @@ mod tests {
         assert!(k.check_any("weights", 3, &k.secret(2, false)).is_err());
         assert!(ActorKeys::from_hex("abc").is_err());
         assert!(check_id("x", u64::MAX).is_err() && check_id("x", MAX_ACTOR_ID - 1).is_ok());
+        assert_ne!(stream_key(MAX_ACTOR_ID - 1, 65535), stream_key(MAX_ACTOR_ID - 2, 65535));
     }
 }

@@ -21,6 +21,7 @@ use iqrl_common::proto::{Counters, RegisterReply, TransitionChunk};
 use tokio::sync::watch;
 use tonic::Status;
 
+use super::identity::stream_key;
 pub use super::state::{ActorRecord, Command, InsertReply, Published, ServiceState};
 use crate::rate_limit::{Counts, RateLimiter};
 
@@ -496,13 +497,6 @@ impl<B: Backend> LearnerLoop<B> {
             tracing::warn!(path = %path.display(), "cannot write status file");
         }
     }
-}
-
-/// The replay stream of env `env` of actor `id`: distinct for every pair, as ids stay
-/// below 2^48 ([`super::identity::MAX_ACTOR_ID`]) and env indices below 2^16
-/// (`distributed.max_envs_per_actor`).
-fn stream_key(id: u64, env: u32) -> u64 {
-    (id << 16) | u64::from(env)
 }
 
 fn internal(e: crate::LearnerError) -> Status {
