@@ -90,6 +90,8 @@ fn chunk(actor_id: u64, seq: u64, reward: f32, action: f32) -> TransitionChunk {
         actor_id,
         seq,
         weights_version: 0,
+        // Set to the secret registration answered.
+        actor_secret: Vec::new(),
         segments: vec![EnvSegment {
             env_index: 0,
             reset_obs: vec![0.0; obs_dim()],
@@ -183,7 +185,7 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         num_envs: 1,
         ..Default::default()
     };
-    let raw_id = rt.block_on(async {
+    let (raw_id, idle) = rt.block_on(async {
         let mut c = connect(&opts(None)).await.unwrap();
         let e = c.register(good_req.clone()).await.unwrap_err();
         assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
@@ -196,12 +198,14 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
             c.register(RegisterRequest { action_dim: 6, ..good_req.clone() }).await.unwrap_err();
         assert!(e.message().starts_with("action_dim"), "{}", e.message());
 
-        let id = c.register(good_req.clone()).await.unwrap().into_inner().actor_id;
-        for (bad, field) in [
+        let reply = c.register(good_req.clone()).await.unwrap().into_inner();
+        let (id, secret) = (reply.actor_id, reply.actor_secret);
+        for (mut bad, field) in [
             (chunk(id, 0, f32::NAN, 0.0), "segments[0].rewards[0]"),
             (chunk(id, 0, 1.0, 2.0), "segments[0].actions[0]"),
             (chunk(id, 0, f32::INFINITY, 0.0), "segments[0].rewards[0]"),
         ] {
+            bad.actor_secret = secret.clone();
             let stream = tokio_stream_once(bad);
             let mut acks = c.ingest(stream).await.unwrap().into_inner();
             let e = acks.message().await.unwrap_err();
@@ -210,6 +214,7 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         }
         // A wrong-length observation.
         let mut bad = chunk(id, 0, 1.0, 0.0);
+        bad.actor_secret = secret.clone();
         bad.segments[0].next_obs.push(0.0);
         let mut acks = c.ingest(tokio_stream_once(bad)).await.unwrap().into_inner();
         let e = acks.message().await.unwrap_err();
@@ -242,7 +247,9 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
             r.status,
             tonic_health::pb::health_check_response::ServingStatus::Serving as i32
         );
-        id
+        // An ingest stream that a client opens and then leaves idle, open until the end.
+        let idle = c.ingest(tokio_stream::pending::<TransitionChunk>()).await.unwrap().into_inner();
+        (id, idle)
     });
 
     // Nothing of the refused data was stored; the good actor keeps being served.
@@ -256,6 +263,8 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         std::thread::sleep(Duration::from_millis(250));
     };
     assert_eq!(stored_of(&s, raw_id), 0, "{s}");
+    // The key actor secrets derive from stays in the checkpoints, out of status.json.
+    assert!(s["state"].get("actor_key").is_none(), "{s}");
     let stored: u64 = s["state"]["actors"]
         .as_object()
         .unwrap()
@@ -264,9 +273,10 @@ fn bad_clients_are_refused_while_a_good_actor_is_served() {
         .sum();
     assert_eq!(stored, st(&s, "agent_steps"), "{s}");
 
-    // SIGTERM: final checkpoint, streams closed, clean exit.
+    // SIGTERM: final checkpoint, streams closed (the idle one too), clean exit.
     learner.signal(libc::SIGTERM);
     assert!(learner.wait(Duration::from_secs(60)).success(), "{}", learner.log_tail());
+    drop(idle);
     assert!(learner.stderr().contains("SIGTERM"), "{}", learner.log_tail());
     let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
     assert!(run.join("checkpoints").join(latest.trim()).join("state.json").is_file());

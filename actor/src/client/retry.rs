@@ -52,7 +52,10 @@ impl Backoff {
     }
 }
 
-/// Whether retrying cannot help.
+/// Whether retrying cannot help: the learner refused what was sent (a malformed or
+/// oversized request: OUT_OF_RANGE is tonic's code for a message over the size
+/// limit; a wrong secret or token), as opposed to not answering or
+/// shutting down (UNAVAILABLE), which a resend after a reconnect may get past.
 pub fn is_permanent(s: &Status) -> bool {
     matches!(
         s.code(),
@@ -60,6 +63,8 @@ pub fn is_permanent(s: &Status) -> bool {
             | Code::FailedPrecondition
             | Code::Unauthenticated
             | Code::PermissionDenied
+            | Code::ResourceExhausted
+            | Code::OutOfRange
             | Code::Unimplemented
     )
 }
@@ -144,6 +149,23 @@ mod tests {
         }
         b.reset();
         assert!(b.delay() < Duration::from_millis(130));
+    }
+
+    #[test]
+    fn refusals_are_permanent_and_unavailability_is_not() {
+        for code in [
+            Code::InvalidArgument,
+            Code::FailedPrecondition,
+            Code::PermissionDenied,
+            Code::ResourceExhausted,
+            Code::OutOfRange,
+            Code::Unauthenticated,
+        ] {
+            assert!(is_permanent(&Status::new(code, "")), "{code:?}");
+        }
+        for code in [Code::Unavailable, Code::Internal, Code::Cancelled, Code::DeadlineExceeded] {
+            assert!(!is_permanent(&Status::new(code, "")), "{code:?}");
+        }
     }
 
     #[test]
