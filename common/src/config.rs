@@ -270,6 +270,24 @@ pub struct DistributedConfig {
     /// Seconds the learner waits, once it stops, for its clients to close their
     /// streams before it closes them itself.
     pub shutdown_grace: u64,
+    /// Acknowledge a chunk only once it is on disk (in the ingest journal, fsynced), so
+    /// that a crashed learner resumes with every acknowledged chunk; false: acks at
+    /// receipt, and a crash loses what came after the last checkpoint.
+    pub durable_acks: bool,
+    /// Most client connections the learner holds open at once; more wait to be accepted.
+    pub max_connections: u32,
+    /// Most concurrent streams (calls) on one connection.
+    pub max_streams_per_connection: u32,
+    /// Seconds an ingest stream may stay without a chunk before the learner closes it
+    /// (the actor reconnects when it has something to send; 0: never).
+    pub idle_stream_timeout: u64,
+    /// Seconds the learning thread may go without finishing a step of its loop before
+    /// health says NOT_SERVING and the stall is counted (checkpoints of a large replay
+    /// take a while: leave room).
+    pub stall_after: u64,
+    /// Seconds with no train actor connected, once one has been, after which the learner
+    /// says so in its log and `status.json` (`iqrl local` then stops; 0: never).
+    pub actors_gone_after: u64,
 }
 
 /// Where replay batches are sampled (`system.replay_sampling`).
@@ -369,6 +387,12 @@ impl Default for DistributedConfig {
             max_message_bytes: 64 << 20,
             max_string_bytes: 256,
             shutdown_grace: 3,
+            durable_acks: true,
+            max_connections: 256,
+            max_streams_per_connection: 16,
+            idle_stream_timeout: 600,
+            stall_after: 300,
+            actors_gone_after: 600,
         }
     }
 }
@@ -618,6 +642,9 @@ impl Config {
             ("distributed.max_eval_returns", n.max_eval_returns),
             ("distributed.max_message_bytes", n.max_message_bytes),
             ("distributed.max_string_bytes", n.max_string_bytes),
+            ("distributed.max_connections", n.max_connections as u64),
+            ("distributed.max_streams_per_connection", n.max_streams_per_connection as u64),
+            ("distributed.stall_after", n.stall_after),
         ] {
             if v == 0 {
                 return bad(key, "must be at least 1".into());

@@ -177,3 +177,74 @@ async fn the_rate_limiter_holds_acks_until_updates_catch_up() {
     let st = learner.finish().await;
     assert_eq!((st.agent_steps, st.updates), (9, 1), "{st:?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn chunks_are_stored_while_the_replay_cannot_serve_a_batch() {
+    // Windows of 10 transitions: a stream of 9 steps cannot be sampled, so no update can
+    // pay off what 9 steps owe. Holding acks then would wait for ever.
+    let limits =
+        Limits { tolerance: 2, allowed: u64::MAX, replay_window: 10, ..Default::default() };
+    let learner = Learner::start(limits, None).await;
+    let mut c = learner.client().await;
+    let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    let mut s = Stream::open(&mut c).await;
+    for seq in 0..3 {
+        assert_eq!(s.acked(chunk(&me, seq, 3, seq == 0, false)).await, seq);
+    }
+    // 12 steps: now sampleable, and the owed updates are paid (one per step after the
+    // first chunk, where learning started).
+    assert_eq!(s.acked(chunk(&me, 3, 3, false, false)).await, 3);
+    s.close().await;
+    let st = learner.finish().await;
+    assert_eq!((st.agent_steps, st.updates), (12, 9), "{st:?}");
+}
+
+/// A learner whose ingest journal lives in `dir`, otherwise as [`Learner::start`].
+async fn journalled(
+    limits: Limits,
+    resumed: Option<ServiceState>,
+    dir: &std::path::Path,
+) -> Learner {
+    let dir = dir.to_path_buf();
+    Learner::start_with(limits, resumed, move |s| s.learner_loop.journal_dir = Some(dir)).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn acknowledged_chunks_survive_a_crash_through_the_journal() {
+    let (live, copy) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let limits = || Limits { allowed: u64::MAX, ..Default::default() };
+    let learner = journalled(limits(), None, live.path()).await;
+    // A new run checkpoints before it serves: a crash at any moment can be resumed.
+    let mut c = learner.client().await;
+    let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    assert_eq!(learner.probe.checkpoints.load(Ordering::SeqCst), 1);
+    let first = learner.probe.last_checkpoint.lock().unwrap().clone();
+    let first: ServiceState = serde_json::from_str(&first).unwrap();
+    assert_eq!((first.journal_epoch, first.agent_steps), (1, 0), "{first:?}");
+    let mut s = Stream::open(&mut c).await;
+    assert_eq!(s.acked(chunk(&me, 0, 4, true, false)).await, 0);
+    assert_eq!(s.acked(chunk(&me, 1, 3, false, true)).await, 1);
+    assert_eq!(s.acked(chunk(&me, 2, 2, true, false)).await, 2);
+    // The learner "crashes" now: what is on disk is what a SIGKILL would leave.
+    for e in std::fs::read_dir(live.path()).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, copy.path().join(p.file_name().unwrap())).unwrap();
+    }
+    s.close().await;
+    let before = learner.finish().await;
+    // Resumed from the only checkpoint, the journal replayed on top: every acked chunk
+    // is held once, the open episode goes on, a resend is recognised.
+    let learner = journalled(limits(), Some(first), copy.path()).await;
+    let mut c = learner.client().await;
+    let reply = register(&mut c, me.again(Role::Train, 2)).await;
+    assert_eq!(reply.next_seq, 3, "chunk 2 is stored: the actor need not resend it");
+    let mut s = Stream::open(&mut c).await;
+    assert_eq!(s.acked(chunk(&me, 2, 2, true, false)).await, 2, "a resend, dropped");
+    assert_eq!(s.acked(chunk(&me, 3, 1, false, false)).await, 3, "the open episode goes on");
+    s.close().await;
+    let after = learner.finish().await;
+    assert_eq!((before.agent_steps, before.episodes), (9, 1), "{before:?}");
+    assert_eq!((after.agent_steps, after.episodes, after.dropped_transitions), (10, 1, 0));
+    assert_eq!(after.actors[&me.id].stored, 10, "{after:?}");
+    assert_eq!(after.duplicate_chunks, 1, "{after:?}");
+}

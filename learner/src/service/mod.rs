@@ -8,6 +8,7 @@
 //! - [`state`]: its counters (saved in checkpoints), what it publishes, its commands.
 //! - [`grpc`]: the handlers (register, ingest, weights, evaluation reports).
 //! - [`identity`]: the secret each actor gets at registration, and its check.
+//! - [`journal`]: the ingest journal that makes acknowledgements durable.
 //! - [`validate`]: what is refused, with which status, naming which field, and the
 //!   size limits.
 //! - [`backend`]: the [`learner_loop::Backend`]s: the real agent and replay buffer, and
@@ -20,6 +21,7 @@
 pub mod backend;
 pub mod grpc;
 pub mod identity;
+pub mod journal;
 pub mod learner_loop;
 pub mod state;
 pub mod validate;
@@ -106,6 +108,7 @@ impl Settings {
                 ..Default::default()
             },
             status_path: run.as_ref().map(|r| r.root().join("status.json")),
+            journal_dir: run.as_ref().filter(|_| d.durable_acks).map(RunDir::checkpoints_dir),
         };
         Self {
             spec,

@@ -40,6 +40,14 @@ pub struct ServiceState {
     /// starts, never written to `status.json`.
     #[serde(default)]
     pub actor_key: String,
+    /// The ingest journal's epoch that continues after this state
+    /// ([`super::journal`]); every checkpoint starts the next.
+    #[serde(default)]
+    pub journal_epoch: u64,
+    /// Streams (actor id, env index) with an open episode: a resumed learner continues
+    /// them.
+    #[serde(default)]
+    pub open_streams: Vec<(u64, u32)>,
 }
 
 impl ServiceState {

@@ -56,7 +56,8 @@ impl Backend for Fake {
         &mut self.replay
     }
     fn can_update(&self) -> bool {
-        self.probe.updates.load(Ordering::SeqCst) < self.probe.allowed.load(Ordering::SeqCst)
+        self.replay.sampleable() > 0
+            && self.probe.updates.load(Ordering::SeqCst) < self.probe.allowed.load(Ordering::SeqCst)
     }
     fn update(&mut self, _want_stats: bool) -> iqrl_learner::Result<Option<Vec<(String, f64)>>> {
         self.probe.updates.fetch_add(1, Ordering::SeqCst);
@@ -94,6 +95,8 @@ pub struct Limits {
     pub publish_every: u64,
     /// Replay slots.
     pub replay_capacity: usize,
+    /// Transitions a replay window spans (a stream shorter than this cannot be sampled).
+    pub replay_window: usize,
 }
 
 impl Default for Limits {
@@ -106,6 +109,7 @@ impl Default for Limits {
             allowed: 0,
             publish_every: 100,
             replay_capacity: 10_000,
+            replay_window: 1,
         }
     }
 }
@@ -140,7 +144,7 @@ impl Learner {
         l.publish_every_updates = limits.publish_every;
         let probe = Arc::new(Probe::default());
         probe.allowed.store(limits.allowed, Ordering::SeqCst);
-        let replay = ReplayBuffer::new(limits.replay_capacity, obs_dim(), 1, 1);
+        let replay = ReplayBuffer::new(limits.replay_capacity, obs_dim(), 1, limits.replay_window);
         let backend = Fake { replay, probe: probe.clone() };
         adjust(&mut settings);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

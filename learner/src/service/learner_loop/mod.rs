@@ -8,10 +8,23 @@
 //! Partial episodes: the steps of an episode are stored as they arrive. When an actor
 //! dies mid-episode the steps stored so far stay in the replay buffer as ordinary
 //! transitions (the stream just has no end; windows never reach past its last step) and
-//! the episode is not counted as completed. When a stream's continuity is lost (the
-//! learner resumed from a checkpoint older than what an actor had acknowledged, or the
-//! learner restarted) the stream is closed: its further steps are dropped, and counted
-//! as `dropped_transitions`, until that env starts a new episode.
+//! the episode is not counted as completed. Which episodes are open is saved in every
+//! checkpoint, so a resumed learner continues them. When a stream's continuity is lost
+//! (an actor acknowledged chunks that this learner does not hold: a resume without the
+//! journal) the stream is closed: its further steps are dropped, and counted as
+//! `dropped_transitions`, until that env starts a new episode.
+//!
+//! Durable acknowledgements: with a journal ([`LoopSettings::journal_dir`]) every
+//! registration and stored chunk is journalled and fsynced before its answer is sent,
+//! and a resumed loop replays the journal on top of the checkpoint
+//! ([`super::journal`]); so an acknowledged chunk is never lost. Without one, acks mean
+//! "received", and what came after the last checkpoint is lost in a crash.
+//!
+//! The rate limiter holds chunks back only while the learner can pay off updates: when
+//! the replay cannot yet serve a batch, chunks are stored whatever is owed (otherwise
+//! both sides would wait on each other for ever).
+
+mod store;
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::mpsc;
@@ -21,7 +34,8 @@ use iqrl_common::proto::{Counters, RegisterReply, TransitionChunk};
 use tokio::sync::watch;
 use tonic::Status;
 
-use super::identity::stream_key;
+use self::store::Stored;
+use super::journal::{Entry, Journal};
 pub use super::state::{ActorRecord, Command, InsertReply, Published, ServiceState};
 use crate::rate_limit::{Counts, RateLimiter};
 
@@ -68,6 +82,9 @@ pub struct LoopSettings {
     pub register_template: RegisterReply,
     /// Where `status.json` goes (updated every second or so), if anywhere.
     pub status_path: Option<std::path::PathBuf>,
+    /// Where the ingest journal goes (the checkpoint directory): acks are sent once what
+    /// they acknowledge is on disk. `None`: acks at receipt, no journal.
+    pub journal_dir: Option<std::path::PathBuf>,
 }
 
 /// Called with `(env_step, stats)` every `log_every_updates` updates.
@@ -87,6 +104,21 @@ pub struct LearnerLoop<B: Backend> {
     last_ckpt_episodes: u64,
     /// When this process's loop started (`wall_s` of train.csv).
     started: Instant,
+    /// A new run (not resumed): it checkpoints before serving, so that a crash at any
+    /// moment leaves something to resume from (with the actor key).
+    fresh: bool,
+    journal: Option<Journal>,
+    /// Answers to send once the journal is committed.
+    unsent: Vec<Answer>,
+}
+
+/// An answer that waits for the journal's commit.
+enum Answer {
+    Insert(InsertReply, Result<Option<(u64, Counters)>, Status>),
+    Register(
+        tokio::sync::oneshot::Sender<Result<RegisterReply, Status>>,
+        Result<RegisterReply, Status>,
+    ),
 }
 
 impl<B: Backend> LearnerLoop<B> {
@@ -98,23 +130,28 @@ impl<B: Backend> LearnerLoop<B> {
         publish: watch::Sender<Published>,
         train_log: Option<TrainLog>,
     ) -> Self {
+        let fresh = resumed.is_none();
         let mut st = resumed.unwrap_or_else(ServiceState::new_run);
         if st.actor_key.is_empty() {
             // A state saved before actors had secrets.
             st.actor_key = super::identity::ActorKeys::generate_hex();
         }
         let last_ckpt_episodes = st.episodes;
+        let open = st.open_streams.iter().map(|&k| (k, true)).collect();
         Self {
             backend,
             s,
             st,
-            open: HashMap::new(),
+            open,
             held: VecDeque::new(),
             publish,
             train_log,
             last_status: Instant::now() - Duration::from_secs(10),
             last_ckpt_episodes,
             started: Instant::now(),
+            fresh,
+            journal: None,
+            unsent: Vec::new(),
         }
     }
 
@@ -154,6 +191,7 @@ impl<B: Backend> LearnerLoop<B> {
     /// checkpoint either way.
     pub fn run(mut self, rx: mpsc::Receiver<Command>) -> crate::Result<ServiceState> {
         let mut was_done = false;
+        self.open_journal()?;
         // The initial (or, resumed, the restored) networks, under a new version.
         self.publish_weights()?;
         loop {
@@ -161,7 +199,7 @@ impl<B: Backend> LearnerLoop<B> {
             //    one when there is neither an update to do nor a chunk to store.
             let c = self.counts();
             let can_update = self.s.limiter.owed(&c) > 0 && self.backend.can_update();
-            let can_store = !self.held.is_empty() && (self.s.limiter.may_insert(&c) || self.done());
+            let can_store = !self.held.is_empty() && self.may_store();
             let first = if !can_update && !can_store {
                 match rx.recv_timeout(Duration::from_millis(200)) {
                     Ok(c) => Some(c),
@@ -184,7 +222,11 @@ impl<B: Backend> LearnerLoop<B> {
                 match c {
                     Command::Register { eval, num_envs, actor_id, next_seq, reply } => {
                         let r = self.register(eval, num_envs, actor_id, next_seq);
-                        let _ = reply.send(r);
+                        if let (Ok(r), Some(j)) = (&r, self.journal.as_mut()) {
+                            let actor_id = r.actor_id;
+                            j.append(&Entry::Register { eval, num_envs, actor_id, next_seq });
+                        }
+                        self.unsent.push(Answer::Register(reply, r));
                     }
                     Command::Insert { chunk, reply } => self.held.push_back((chunk, reply)),
                     Command::EvalColumns { reply } => {
@@ -201,14 +243,27 @@ impl<B: Backend> LearnerLoop<B> {
             if stop {
                 break;
             }
-            // 2. Store what the limiter allows.
-            while !self.held.is_empty()
-                && (self.s.limiter.may_insert(&self.counts()) || self.done())
-            {
+            // 2. Store what the limiter allows, then make it durable and answer.
+            while !self.held.is_empty() && self.may_store() {
                 let (chunk, reply) = self.held.pop_front().expect("not empty");
-                let r = self.insert(chunk);
-                let _ = reply.send(r);
+                let r = match self.insert(&chunk) {
+                    Ok(Stored::New(seq)) => {
+                        if let Some(j) = self.journal.as_mut() {
+                            j.append(&Entry::Chunk(chunk));
+                        }
+                        Ok(Some((seq, self.counters())))
+                    }
+                    Ok(Stored::Resend(seq)) => Ok(Some((seq, self.counters()))),
+                    Ok(Stored::BudgetSpent) => Ok(None),
+                    Err(s) => Err(s),
+                };
+                self.unsent.push(Answer::Insert(reply, r));
             }
+            let every = self.s.checkpoint_every_episodes;
+            if every > 0 && self.st.episodes >= self.last_ckpt_episodes + every {
+                self.checkpoint()?;
+            }
+            self.answer()?;
             // 3. One owed update (once the replay can serve a batch).
             if self.s.limiter.owed(&self.counts()) > 0 && self.backend.can_update() {
                 let log_due = self.s.log_every_updates > 0
@@ -247,202 +302,14 @@ impl<B: Backend> LearnerLoop<B> {
             }
             self.maybe_status();
         }
-        // Refuse whatever still waits: those chunks were never acknowledged.
+        // Answer what is stored; refuse whatever still waits: never acknowledged.
+        self.answer()?;
         for (_, reply) in self.held.drain(..) {
             let _ = reply.send(Err(Status::unavailable("the learner is shutting down")));
         }
         self.checkpoint()?;
         self.write_status();
         Ok(self.st)
-    }
-
-    fn register(
-        &mut self,
-        eval: bool,
-        num_envs: u32,
-        actor_id: u64,
-        next_seq: u64,
-    ) -> Result<RegisterReply, Status> {
-        // The handler has checked a known id's secret: it was handed out by this run.
-        let id = if actor_id == 0 { self.st.next_actor_id } else { actor_id };
-        if id >= super::identity::MAX_ACTOR_ID {
-            return Err(Status::resource_exhausted(
-                "actor_id: this run has no id left to hand out",
-            ));
-        }
-        // A reconnect may come to a learner resumed from a checkpoint that never saw
-        // this id: ids up to it are reserved so they are not handed out again.
-        self.st.next_actor_id = self.st.next_actor_id.max(id + 1);
-        let fresh = !self.st.actors.contains_key(&id);
-        let rec = self.st.actors.entry(id).or_default();
-        if !fresh && rec.eval != eval {
-            return Err(Status::permission_denied(format!(
-                "role: actor {id} registered in the {} role and keeps it",
-                if rec.eval { "eval" } else { "train" }
-            )));
-        }
-        if rec.num_envs != 0 && rec.num_envs != num_envs {
-            return Err(Status::invalid_argument(format!(
-                "num_envs: actor {id} registered {} envs before, now {num_envs}",
-                rec.num_envs
-            )));
-        }
-        rec.eval = eval;
-        rec.num_envs = num_envs;
-        if next_seq > rec.next_seq {
-            // The actor holds nothing below `next_seq` any more, but this learner never
-            // stored those chunks (it resumed from an older checkpoint): they are lost.
-            tracing::warn!(
-                actor = id,
-                lost_chunks = next_seq - rec.next_seq,
-                "chunks acknowledged before the learner restarted were not in its checkpoint"
-            );
-            rec.next_seq = next_seq;
-            for e in 0..num_envs {
-                self.open.insert((id, e), false);
-            }
-        }
-        let mut reply = self.s.register_template.clone();
-        reply.actor_id = id;
-        reply.next_seq = rec.next_seq;
-        reply.env_seeds = iqrl_common::env::env_seeds(reply.run_seed, id, num_envs as usize);
-        tracing::info!(actor = id, eval, num_envs, next_seq = reply.next_seq, "actor registered");
-        Ok(reply)
-    }
-
-    fn insert(&mut self, chunk: TransitionChunk) -> Result<Option<(u64, Counters)>, Status> {
-        let id = chunk.actor_id;
-        let Some(rec) = self.st.actors.get(&id) else {
-            return Err(Status::failed_precondition(format!(
-                "actor_id: {id} is not registered with this learner; call Register first"
-            )));
-        };
-        if rec.eval {
-            return Err(Status::failed_precondition(format!(
-                "actor_id: {id} registered in the eval role, which sends no transitions"
-            )));
-        }
-        if let Some(s) = chunk.segments.iter().find(|s| s.env_index >= rec.num_envs) {
-            return Err(Status::invalid_argument(format!(
-                "env_index: {} but actor {id} registered {} envs",
-                s.env_index, rec.num_envs
-            )));
-        }
-        if chunk.seq < rec.next_seq {
-            self.st.duplicate_chunks += 1;
-            return Ok(Some((rec.next_seq - 1, self.counters())));
-        }
-        if chunk.seq > rec.next_seq {
-            return Err(Status::failed_precondition(format!(
-                "seq: expected {} from actor {id}, got {}; chunks must be sent in order",
-                rec.next_seq, chunk.seq
-            )));
-        }
-        if self.done() {
-            return Ok(None);
-        }
-        self.plan_whole(&chunk)?;
-        let mut stored = 0u64;
-        let mut episodes = 0u64;
-        for s in &chunk.segments {
-            let key = (id, s.env_index);
-            let stream = stream_key(id, s.env_index);
-            if !s.reset_obs.is_empty() {
-                self.backend.replay().begin_episode(stream, &s.reset_obs).map_err(internal)?;
-                self.open.insert(key, true);
-            }
-            let (od, ad) = (
-                s.next_obs.len() / s.rewards.len().max(1),
-                s.actions.len() / s.rewards.len().max(1),
-            );
-            for j in 0..s.rewards.len() {
-                if !self.open.get(&key).copied().unwrap_or(false) {
-                    self.st.dropped_transitions += 1;
-                    continue;
-                }
-                let (t, u) = (s.terminated[j], s.truncated[j]);
-                self.backend
-                    .replay()
-                    .push(
-                        stream,
-                        &s.actions[j * ad..(j + 1) * ad],
-                        s.rewards[j],
-                        &s.next_obs[j * od..(j + 1) * od],
-                        t,
-                        u,
-                    )
-                    .map_err(internal)?;
-                stored += 1;
-                if t || u {
-                    self.open.insert(key, false);
-                    episodes += 1;
-                }
-            }
-        }
-        let rec = self.st.actors.get_mut(&id).expect("checked above");
-        rec.next_seq += 1;
-        rec.stored += stored;
-        rec.acted_version = rec.acted_version.max(chunk.weights_version);
-        self.st.agent_steps += stored;
-        self.st.env_steps += stored * self.s.action_repeat as u64;
-        self.st.episodes += episodes;
-        if self.st.learning_start_steps.is_none() && self.s.limiter.learning_started(&self.counts())
-        {
-            self.st.learning_start_steps = Some(self.st.agent_steps);
-            tracing::info!(
-                episodes = self.st.episodes,
-                agent_steps = self.st.agent_steps,
-                "learning starts"
-            );
-        }
-        let acked = chunk.seq;
-        if episodes > 0 {
-            let c = self.counters();
-            self.publish.send_modify(|p| p.counters = c);
-            let every = self.s.checkpoint_every_episodes;
-            if every > 0 && self.st.episodes >= self.last_ckpt_episodes + every {
-                self.checkpoint().map_err(|e| Status::internal(format!("checkpoint: {e}")))?;
-            }
-        }
-        Ok(Some((acked, self.counters())))
-    }
-
-    /// Makes sure that storing `chunk` cannot fail half-way: its slots fit the replay,
-    /// and a stream it continues still holds its latest observation after the chunk's
-    /// writes (otherwise that stream has lost continuity, as after a restart, and its
-    /// steps are dropped until its next reset). Refuses before anything is stored.
-    fn plan_whole(&mut self, chunk: &TransitionChunk) -> Result<(), Status> {
-        let allocs: u64 = chunk
-            .segments
-            .iter()
-            .map(|s| s.rewards.len() as u64 + u64::from(!s.reset_obs.is_empty()))
-            .sum();
-        let capacity = self.backend.replay().capacity() as u64;
-        if allocs >= capacity {
-            return Err(Status::resource_exhausted(format!(
-                "segments: {allocs} steps and resets are more than the replay holds \
-                 ({capacity}, td3.buffer_size)"
-            )));
-        }
-        let mut seen = std::collections::HashSet::new();
-        for s in &chunk.segments {
-            let key = (chunk.actor_id, s.env_index);
-            let first = seen.insert(key);
-            if first
-                && s.reset_obs.is_empty()
-                && self.open.get(&key).copied().unwrap_or(false)
-                && !self.backend.replay().can_continue(stream_key(key.0, key.1), allocs)
-            {
-                tracing::warn!(
-                    actor = key.0,
-                    env = key.1,
-                    "an open episode's last observation left the replay: dropping its steps \
-                     until the next reset"
-                );
-                self.open.insert(key, false);
-            }
-        }
-        Ok(())
     }
 
     fn publish_weights(&mut self) -> crate::Result<()> {
@@ -460,9 +327,81 @@ impl<B: Backend> LearnerLoop<B> {
         Ok(())
     }
 
+    /// Whether a held chunk may be stored now: the limiter allows it, or the budget is
+    /// spent (the chunk is answered without storing), or the replay cannot serve a
+    /// batch until more is stored (so no owed update can be paid off before).
+    fn may_store(&mut self) -> bool {
+        self.s.limiter.may_insert(&self.counts())
+            || self.done()
+            || self.backend.replay().sampleable() == 0
+    }
+
+    /// Opens the journal (when there is one): replays what it holds on top of the
+    /// resumed state, or, for a new run, writes the first checkpoint.
+    fn open_journal(&mut self) -> crate::Result<()> {
+        let Some(dir) = self.s.journal_dir.clone() else { return Ok(()) };
+        let (journal, entries) = Journal::open(&dir, self.st.journal_epoch)?;
+        let fresh = std::mem::replace(&mut self.fresh, false);
+        if fresh {
+            self.journal = Some(journal);
+            return self.checkpoint();
+        }
+        let (mut chunks, mut refused) = (0u64, 0u64);
+        for e in &entries {
+            let ok = match e {
+                Entry::Register { eval, num_envs, actor_id, next_seq } => {
+                    self.register(*eval, *num_envs, *actor_id, *next_seq).is_ok()
+                }
+                Entry::Chunk(c) => {
+                    chunks += 1;
+                    self.insert(c).is_ok()
+                }
+            };
+            refused += u64::from(!ok);
+        }
+        if refused > 0 {
+            tracing::error!(refused, "journal entries that no longer apply (a changed config?)");
+        }
+        tracing::info!(
+            chunks,
+            entries = entries.len(),
+            agent_steps = self.st.agent_steps,
+            "replayed the ingest journal"
+        );
+        self.journal = Some(journal);
+        Ok(())
+    }
+
+    /// Commits the journal, then sends the answers that waited for it.
+    fn answer(&mut self) -> crate::Result<()> {
+        if self.unsent.is_empty() {
+            return Ok(());
+        }
+        let committed = self.journal.as_mut().map_or(Ok(()), Journal::commit);
+        let refusal = |e: &crate::LearnerError| {
+            Status::unavailable(format!("the learner cannot write its journal: {e}"))
+        };
+        for a in self.unsent.drain(..) {
+            match (a, &committed) {
+                (Answer::Insert(tx, r), Ok(())) => drop(tx.send(r)),
+                (Answer::Register(tx, r), Ok(())) => drop(tx.send(r)),
+                (Answer::Insert(tx, _), Err(e)) => drop(tx.send(Err(refusal(e)))),
+                (Answer::Register(tx, _), Err(e)) => drop(tx.send(Err(refusal(e)))),
+            }
+        }
+        committed
+    }
+
     fn checkpoint(&mut self) -> crate::Result<()> {
+        // Everything journalled so far is in this checkpoint: the next epoch starts.
+        self.st.journal_epoch += 1;
+        self.st.open_streams = self.open.iter().filter(|e| *e.1).map(|e| *e.0).collect();
+        self.st.open_streams.sort_unstable();
         let json = serde_json::to_string(&self.st).expect("service state serialises");
         self.backend.checkpoint(&json)?;
+        if let Some(j) = self.journal.as_mut() {
+            j.rotate(self.st.journal_epoch)?;
+        }
         self.last_ckpt_episodes = self.st.episodes;
         tracing::info!(
             episodes = self.st.episodes,
@@ -497,8 +436,4 @@ impl<B: Backend> LearnerLoop<B> {
             tracing::warn!(path = %path.display(), "cannot write status file");
         }
     }
-}
-
-fn internal(e: crate::LearnerError) -> Status {
-    Status::internal(format!("storing the chunk: {e}"))
 }
