@@ -19,6 +19,10 @@ export IQRL_BIN="${IQRL_BIN:-$home/target/release/iqrl}"
 run_dir="${IQRL_RUN_DIR:?actors.sbatch: set IQRL_RUN_DIR to the directory of the running run}"
 [[ -s "$run_dir/deploy/token" ]] || die "$run_dir/deploy/token missing: is $run_dir a run started by iqrl.sbatch?"
 export IQRL_LEARNER_FILE="$run_dir/deploy/learner.url" IQRL_TOKEN_FILE="$run_dir/deploy/token"
+if [[ -s "$run_dir/deploy/tls/ca.pem" ]]; then
+  # The run's own CA (iqrl.sbatch made it); otherwise set IQRL_TLS_CA to the operator's.
+  export IQRL_TLS_CA="$run_dir/deploy/tls/ca.pem" IQRL_TLS_DOMAIN=iqrl-learner
+fi
 export IQRL_ROLE=train IQRL_ENVS="${IQRL_ENVS:-4}"
 srun --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" --kill-on-bad-exit=0 \
   --output="$run_dir/logs/actor-extra-$SLURM_JOB_ID-%t.log" "$home/deploy/bin/actor-start"

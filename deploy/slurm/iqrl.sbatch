@@ -72,11 +72,19 @@ if [[ ! -s "$IQRL_TOKEN_FILE" ]]; then
     mv "$IQRL_TOKEN_FILE.tmp" "$IQRL_TOKEN_FILE")
 fi
 
+# TLS for the gRPC link (the token and the actors' secrets must not cross the network in
+# plain text): the run's own CA and learner certificate, made at its first start and
+# kept across requeues (deploy/bin/make-tls), unless IQRL_TLS_CERT names the operator's.
+if [[ -z "${IQRL_TLS_CERT:-}" ]]; then
+  "$bindir/make-tls" "$share/tls" iqrl-learner
+  export IQRL_TLS_CERT="$share/tls/tls.crt" IQRL_TLS_KEY="$share/tls/tls.key"
+  export IQRL_TLS_CA="$share/tls/ca.pem" IQRL_TLS_DOMAIN=iqrl-learner
+fi
+
 # The learner runs on the first node of component 0, where this script runs too. It
 # binds a free port (or IQRL_PORT) and writes the address it bound to a file.
 host="${IQRL_LEARNER_HOST:-$(hostname)}"
-scheme=http
-[[ -n "${IQRL_TLS_CERT:-}" ]] && scheme=https
+scheme=https
 restarts="${SLURM_RESTART_COUNT:-0}"
 log "job $SLURM_JOB_ID (restart $restarts) run dir $run_dir learner on $host"
 

@@ -48,6 +48,11 @@ pub struct LearnerArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, value_name = "FILE", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Serve a --token-file without TLS on a non-loopback address: anyone on the network
+    /// path can then read the token and the actors' secrets (only for a network you
+    /// trust).
+    #[arg(long)]
+    pub allow_plaintext_token: bool,
     /// Publish new weights every this many updates (`distributed.publish_every_updates`,
     /// default 100).
     #[arg(long)]
@@ -84,6 +89,16 @@ pub fn integer_override(key: &str, v: u64) -> Override {
 
 /// Runs the command.
 pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.token_file.is_none()
+            || a.tls_cert.is_some()
+            || a.listen.ip().is_loopback()
+            || a.allow_plaintext_token,
+        "--token-file without --tls-cert on {}: the token would cross the network in plain \
+         text, readable by anyone on the path. Serve TLS (--tls-cert, --tls-key), listen on \
+         loopback, or pass --allow-plaintext-token on a network you trust",
+        a.listen
+    );
     let flags = a.distributed_overrides();
     let (cfg, run, resumed) = match &a.resume {
         Some(dir) => {

@@ -138,6 +138,9 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     let mut last_print = Instant::now() - Duration::from_secs(a.progress_every);
     let mut learner_exit = None;
     let mut signalled = false;
+    // When every train actor has exited before the run is done, since when, and why.
+    let mut actors_gone: Option<Instant> = None;
+    let mut gave_up: Option<String> = None;
     loop {
         std::thread::sleep(Duration::from_millis(250));
         if stop.load(Ordering::SeqCst) && !signalled {
@@ -152,6 +155,29 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
                 if p.name == "learner" && learner_exit.is_none() {
                     learner_exit = Some((st, Instant::now()));
                 }
+            }
+        }
+        if learner_exit.is_none() && gave_up.is_none() && !signalled {
+            let exits = actor_exits(&mut procs)?;
+            let done = read_status(&status_path)["done"].as_bool().unwrap_or(false);
+            actors_gone = match (exits.is_empty(), done) {
+                (false, false) => actors_gone.or(Some(Instant::now())),
+                _ => None,
+            };
+            // The learner says `done` within a second of the actors' last chunk: give it
+            // a few before calling their exit a failure.
+            if actors_gone.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
+                let why = format!(
+                    "every train actor exited before the run was done ({}); see their logs in \
+                     {}. Stopping the learner: it writes a checkpoint, and `iqrl learner \
+                     --resume {}` with new actors goes on",
+                    exits.join(", "),
+                    logs.display(),
+                    run_dir.display()
+                );
+                println!("{why}");
+                terminate(&procs[0].child);
+                gave_up = Some(why);
             }
         }
         if last_print.elapsed() >= Duration::from_secs(a.progress_every) {
@@ -180,6 +206,9 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
                     "{}",
                     progress_line(&status_path, &eval_csv, env_steps, started.elapsed())
                 );
+                if let Some(why) = gave_up {
+                    anyhow::bail!(why);
+                }
                 anyhow::ensure!(
                     st.success() || signalled,
                     "the learner failed ({st}); see {}",
@@ -233,11 +262,28 @@ fn wait_for_addr(file: &Path, learner: &mut Proc, stop: &AtomicBool) -> anyhow::
     }
 }
 
-fn progress_line(status: &Path, eval_csv: &Path, budget: Option<u64>, t: Duration) -> String {
-    let s: serde_json::Value = std::fs::read_to_string(status)
+/// `name (exit status)` of every train actor when all have exited; empty otherwise.
+fn actor_exits(procs: &mut [Proc]) -> anyhow::Result<Vec<String>> {
+    let mut exits = Vec::new();
+    for p in procs.iter_mut().filter(|p| p.name.starts_with("actor-")) {
+        match p.child.try_wait()? {
+            Some(st) => exits.push(format!("{}: {st}", p.name)),
+            None => return Ok(Vec::new()),
+        }
+    }
+    Ok(exits)
+}
+
+/// The learner's `status.json` (null before its first write).
+fn read_status(status: &Path) -> serde_json::Value {
+    std::fs::read_to_string(status)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or_default();
+        .unwrap_or_default()
+}
+
+fn progress_line(status: &Path, eval_csv: &Path, budget: Option<u64>, t: Duration) -> String {
+    let s = read_status(status);
     let st = &s["state"];
     let steps = st["env_steps"].as_u64().unwrap_or(0);
     let last_eval = std::fs::read_to_string(eval_csv)

@@ -46,6 +46,11 @@ spec:
               value: 0.0.0.0:50051
             - name: IQRL_TOKEN_FILE
               value: /etc/iqrl/token/token
+            # Plain text inside the cluster network: the kubelet's gRPC probes below
+            # cannot speak TLS. On a cluster network you do not trust, serve TLS
+            # (IQRL_TLS_CERT, IQRL_TLS_KEY from a Secret) and probe with an exec probe.
+            - name: IQRL_ALLOW_PLAINTEXT_TOKEN
+              value: "1"
           ports:
             - name: grpc
               containerPort: 50051

@@ -18,6 +18,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use iqrl_common::TaskSpec;
 
+use super::health::Heartbeat;
 use super::identity::ActorKeys;
 use super::state::{Command, Published};
 use super::validate::{self, Limits};
@@ -45,6 +46,8 @@ pub struct Guards {
     pub limits: Limits,
     /// Turns true when the service stops: streams close even when clients keep them open.
     pub closing: watch::Receiver<bool>,
+    /// Counts open ingest streams (for health's "every train actor gone").
+    pub beat: Arc<Heartbeat>,
 }
 
 impl LearnerService {
@@ -142,12 +145,21 @@ impl Learner for LearnerService {
         let this = self.clone();
         let mut closing = self.guards.closing.clone();
         let (tx, rx) = tokio::sync::mpsc::channel::<Result<Ack, Status>>(16);
+        let idle = self.guards.limits.idle_stream;
         tokio::spawn(async move {
+            let _open = this.guards.beat.stream_opened();
             loop {
                 let next = tokio::select! {
-                    m = inbound.message() => m,
+                    m = inbound.message() => Some(m),
                     // Stopping: end the stream even if the client keeps it open idle.
                     _ = closing.wait_for(|c| *c) => break,
+                    _ = sleep_or_never(idle) => None,
+                };
+                let Some(next) = next else {
+                    // Transient: an actor with something to send opens a new stream.
+                    let why = "ingest: no chunk within distributed.idle_stream_timeout";
+                    let _ = tx.send(Err(Status::deadline_exceeded(why))).await;
+                    break;
                 };
                 let chunk = match next {
                     Ok(Some(c)) => c,
@@ -261,6 +273,14 @@ impl Learner for LearnerService {
         .await
         .map_err(|e| Status::internal(format!("eval log: {e}")))?;
         Ok(Response::new(EvalReply {}))
+    }
+}
+
+/// Sleeps for `d`, or for ever when `None`.
+async fn sleep_or_never(d: Option<std::time::Duration>) {
+    match d {
+        Some(d) => tokio::time::sleep(d).await,
+        None => std::future::pending().await,
     }
 }
 

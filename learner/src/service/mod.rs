@@ -9,6 +9,8 @@
 //! - [`grpc`]: the handlers (register, ingest, weights, evaluation reports).
 //! - [`identity`]: the secret each actor gets at registration, and its check.
 //! - [`journal`]: the ingest journal that makes acknowledgements durable.
+//! - [`health`]: the learner thread's heartbeat behind the health status.
+//! - [`connections`]: the bound on open client connections.
 //! - [`validate`]: what is refused, with which status, naming which field, and the
 //!   size limits.
 //! - [`backend`]: the [`learner_loop::Backend`]s: the real agent and replay buffer, and
@@ -19,7 +21,9 @@
 //! clients [`Settings::shutdown_grace`] to close their streams after that.
 
 pub mod backend;
+pub mod connections;
 pub mod grpc;
+pub mod health;
 pub mod identity;
 pub mod journal;
 pub mod learner_loop;
@@ -68,6 +72,8 @@ pub struct Settings {
     /// Once stopping, how long clients have to close their streams before the server
     /// drops them.
     pub shutdown_grace: Duration,
+    /// When health turns NOT_SERVING, and when the learner says its actors are gone.
+    pub watch: health::Watch,
 }
 
 impl Settings {
@@ -109,6 +115,7 @@ impl Settings {
             },
             status_path: run.as_ref().map(|r| r.root().join("status.json")),
             journal_dir: run.as_ref().filter(|_| d.durable_acks).map(RunDir::checkpoints_dir),
+            heartbeat: Default::default(),
         };
         Self {
             spec,
@@ -118,6 +125,11 @@ impl Settings {
             wait_final_eval: Duration::from_secs(d.wait_final_eval),
             limits: Limits::from_config(d),
             shutdown_grace: Duration::from_secs(d.shutdown_grace),
+            watch: health::Watch {
+                stall_after: Duration::from_secs(d.stall_after),
+                actors_gone_after: (d.actors_gone_after > 0)
+                    .then(|| Duration::from_secs(d.actors_gone_after)),
+            },
         }
     }
 }
@@ -137,8 +149,17 @@ pub async fn run<B: Backend>(
     resumed: Option<ServiceState>,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<ServiceState> {
-    let Settings { spec, learner_loop, security, run, wait_final_eval, limits, shutdown_grace } =
-        settings;
+    let Settings {
+        spec,
+        learner_loop,
+        security,
+        run,
+        wait_final_eval,
+        limits,
+        shutdown_grace,
+        watch: watch_limits,
+    } = settings;
+    let beat = learner_loop.heartbeat.clone();
     let logger = run.as_ref().map(RunLogger::new).transpose()?.map(Arc::new);
     let reported_version = Arc::new(AtomicU64::new(0));
     let eval_sink: grpc::EvalSink = {
@@ -164,11 +185,16 @@ pub async fn run<B: Backend>(
     let the_loop = LearnerLoop::new(backend, learner_loop, resumed, pub_tx, train_log);
     let keys = ActorKeys::from_hex(&the_loop.state().actor_key)?;
     let (closing_tx, closing) = watch::channel(false);
+    let thread_beat = beat.clone();
     let loop_thread = std::thread::Builder::new()
         .name("learner".into())
-        .spawn(move || the_loop.run(cmd_rx))
+        .spawn(move || {
+            // Health turns NOT_SERVING however the thread ends, a panic included.
+            let _stopped = health::StopOnDrop(thread_beat);
+            the_loop.run(cmd_rx)
+        })
         .map_err(|e| LearnerError::Service(format!("starting the learner thread: {e}")))?;
-    let guards = Guards { keys, limits, closing: closing.clone() };
+    let guards = Guards { keys, limits, closing: closing.clone(), beat: beat.clone() };
     let service = LearnerService::new(cmd_tx.clone(), pub_rx.clone(), spec, eval_sink, guards);
     let stop = async move {
         tokio::select! {
@@ -189,7 +215,7 @@ pub async fn run<B: Backend>(
     };
     tracing::info!(tls = security.tls.is_some(), token = security.token.is_some(), "serving");
     let served = tokio::select! {
-        r = serve(listener, service, &security, stop) => r,
+        r = serve(listener, service, &security, (beat, watch_limits), stop) => r,
         _ = grace => {
             tracing::warn!(grace_s = shutdown_grace.as_secs_f64(), "connections still open: dropping them");
             Ok(())
@@ -285,33 +311,41 @@ pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     std::hint::black_box(diff) == 0
 }
 
-/// Serves `service` and the health service on `listener` until `shutdown` resolves.
+/// Serves `service` and the health service on `listener` until `shutdown` resolves,
+/// at most [`Limits::connections`] connections at once and
+/// [`Limits::streams_per_connection`] streams on each; health follows `beat`.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     service: LearnerService,
     security: &Security,
+    (beat, watch): (Arc<health::Heartbeat>, health::Watch),
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
     let check = TokenCheck::new(security.token.as_deref());
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
-    let most = service.limits().message_bytes;
+    let watcher = tokio::spawn(health::watch(health, beat, watch));
+    let limits = service.limits().clone();
     let learner = LearnerServer::new(service)
-        .max_decoding_message_size(most)
+        .max_decoding_message_size(limits.message_bytes)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    // HTTP/2 pings find peers that vanished without closing their connection.
     let mut builder = Server::builder()
-        .http2_keepalive_interval(Some(std::time::Duration::from_secs(10)))
-        .tcp_nodelay(true);
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .max_concurrent_streams(limits.streams_per_connection);
     if let Some((cert, key)) = &security.tls {
         builder =
             builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;
     }
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-    builder
+    let incoming = connections::incoming(listener, limits.connections);
+    let served = builder
         .add_service(health_service)
         .add_service(InterceptedService::new(learner, check))
         .serve_with_incoming_shutdown(incoming, shutdown)
-        .await
+        .await;
+    watcher.abort();
+    served
 }
 
 #[cfg(test)]

@@ -25,6 +25,12 @@ pub struct Limits {
     pub message_bytes: usize,
     /// Bytes of one string.
     pub string_bytes: usize,
+    /// An ingest stream without a chunk for this long is closed (`None`: never).
+    pub idle_stream: Option<std::time::Duration>,
+    /// Client connections held open at once.
+    pub connections: usize,
+    /// Concurrent streams on one connection.
+    pub streams_per_connection: u32,
 }
 
 impl Limits {
@@ -38,6 +44,10 @@ impl Limits {
             eval_returns: d.max_eval_returns,
             message_bytes: usize::try_from(d.max_message_bytes).unwrap_or(usize::MAX),
             string_bytes: usize::try_from(d.max_string_bytes).unwrap_or(usize::MAX),
+            idle_stream: (d.idle_stream_timeout > 0)
+                .then(|| std::time::Duration::from_secs(d.idle_stream_timeout)),
+            connections: d.max_connections as usize,
+            streams_per_connection: d.max_streams_per_connection,
         }
     }
 }

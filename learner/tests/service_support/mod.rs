@@ -5,7 +5,7 @@
 
 #![allow(dead_code)] // each test binary uses its own part
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -43,6 +43,8 @@ pub struct Probe {
     pub last_checkpoint: Mutex<String>,
     /// Evaluation rows the service asked columns for (one per accepted report).
     pub eval_rows: AtomicU64,
+    /// While set, an update does not return (a learner thread that hangs).
+    pub hang: AtomicBool,
 }
 
 /// A real replay buffer with counted updates.
@@ -60,6 +62,9 @@ impl Backend for Fake {
             && self.probe.updates.load(Ordering::SeqCst) < self.probe.allowed.load(Ordering::SeqCst)
     }
     fn update(&mut self, _want_stats: bool) -> iqrl_learner::Result<Option<Vec<(String, f64)>>> {
+        while self.probe.hang.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         self.probe.updates.fetch_add(1, Ordering::SeqCst);
         Ok(None)
     }

@@ -85,6 +85,8 @@ pub struct LoopSettings {
     /// Where the ingest journal goes (the checkpoint directory): acks are sent once what
     /// they acknowledge is on disk. `None`: acks at receipt, no journal.
     pub journal_dir: Option<std::path::PathBuf>,
+    /// Beaten at every turn of the loop (health reads it).
+    pub heartbeat: std::sync::Arc<super::health::Heartbeat>,
 }
 
 /// Called with `(env_step, stats)` every `log_every_updates` updates.
@@ -195,6 +197,7 @@ impl<B: Backend> LearnerLoop<B> {
         // The initial (or, resumed, the restored) networks, under a new version.
         self.publish_weights()?;
         loop {
+            self.s.heartbeat.beat();
             // 1. Take every waiting command; inserts queue behind the limiter. Wait for
             //    one when there is neither an update to do nor a chunk to store.
             let c = self.counts();
@@ -424,11 +427,15 @@ impl<B: Backend> LearnerLoop<B> {
         let mut state = serde_json::to_value(&self.st).expect("service state serialises");
         // The key proves actor identities; status.json is for anyone who reads the run.
         state.as_object_mut().map(|o| o.remove("actor_key"));
+        let (stalls, stalled, actors_gone) = self.s.heartbeat.report();
         let v = serde_json::json!({
             "state": state,
             "learning_started": c.learning_started,
             "done": c.done,
             "noise_std": c.noise_std,
+            "stalls": stalls,
+            "stalled": stalled,
+            "actors_gone": actors_gone,
         });
         // Written whole then renamed, so readers never see half a file.
         let tmp = path.with_extension("json.tmp");
