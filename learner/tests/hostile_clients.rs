@@ -142,6 +142,7 @@ async fn oversized_and_malformed_requests_are_refused_before_any_work() {
         eval_returns: 5,
         message_bytes: 2048,
         string_bytes: 64,
+        ..RequestLimits::default()
     };
     let learner = Learner::start_with(Limits::default(), None, |s| s.limits = limits).await;
     let mut c = learner.client().await;
