@@ -70,10 +70,19 @@ def cross_check(docs, built):
         fail("the learner must request nvidia.com/gpu: 1")
     if "nvidia.com/gpu.product" not in pod.get("nodeSelector", {}):
         fail("the learner needs a GPU-model nodeSelector (nvidia.com/gpu.product)")
+    # The gRPC port serves TLS, which the kubelet's probes cannot speak: they ask the
+    # plaintext health-only port (IQRL_HEALTH_LISTEN).
+    env = env_of(c)
+    if not env.get("IQRL_TLS_CERT") or not env.get("IQRL_TLS_KEY"):
+        fail("the learner must serve TLS (IQRL_TLS_CERT, IQRL_TLS_KEY)")
+    health_port = int(env.get("IQRL_HEALTH_LISTEN", ":0").rsplit(":", 1)[1])
+    ports = {p["name"]: p["containerPort"] for p in c["ports"]}
+    if ports.get("health") != health_port:
+        fail("the learner needs a container port `health` at IQRL_HEALTH_LISTEN's port")
     for probe in ("readinessProbe", "startupProbe", "livenessProbe"):
         g = c.get(probe, {}).get("grpc")
-        if not g or g["port"] != c["ports"][0]["containerPort"]:
-            fail(f"the learner's {probe} must be a grpc probe on its gRPC port")
+        if not g or g["port"] != health_port:
+            fail(f"the learner's {probe} must be a grpc probe on its health port")
     mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
     claims = [t["metadata"]["name"] for t in spec.get("volumeClaimTemplates", [])]
     if "runs" not in claims or "IQRL_RUNS" not in env_of(c):
@@ -87,11 +96,17 @@ def cross_check(docs, built):
         fail("the learner Service's selector does not match the learner pod's labels")
     if service["spec"]["ports"][0]["targetPort"] not in ("grpc", c["ports"][0]["containerPort"]):
         fail("the learner Service does not target the gRPC port")
-    url = f"http://{service['metadata']['name']}:{service['spec']['ports'][0]['port']}"
+    url = f"https://{service['metadata']['name']}:{service['spec']['ports'][0]['port']}"
     for dep in (actors, one(docs, "Deployment", "iqrl-evaluator")):
         (ac,) = dep["spec"]["template"]["spec"]["containers"]
         if env_of(ac).get("IQRL_LEARNER") != url:
             fail(f"{dep['metadata']['name']} must reach the learner at {url}")
+        if not env_of(ac).get("IQRL_TLS_CA"):
+            fail(f"{dep['metadata']['name']} must check the learner's certificate (IQRL_TLS_CA)")
+        for v in dep["spec"]["template"]["spec"]["volumes"]:
+            items = [i["key"] for i in v.get("secret", {}).get("items", [])]
+            if v.get("secret", {}).get("secretName", "").startswith("iqrl-tls") and items != ["ca.pem"]:
+                fail(f"{dep['metadata']['name']} must mount only ca.pem of the TLS Secret")
 
     # Every Secret and ConfigMap a pod uses exists (after kustomize: with its hash suffix).
     if built:
@@ -113,9 +128,9 @@ def cross_check(docs, built):
         cms = [d for d in objs if d["kind"] == "ConfigMap"]
         if len(cms) != 1 or not {"IQRL_TASK", "IQRL_RUN_NAME"} <= set(cms[0].get("data", {})):
             fail("the build must hold one ConfigMap (run.env) with IQRL_TASK and IQRL_RUN_NAME")
-        secrets = [d for d in objs if d["kind"] == "Secret"]
-        if len(secrets) != 1 or "token" not in secrets[0].get("data", {}):
-            fail("the build must hold one Secret with the key `token`")
+        keys = sorted(sorted(d.get("data", {})) for d in objs if d["kind"] == "Secret")
+        if keys != [["ca.pem", "tls.crt", "tls.key"], ["token"]]:
+            fail(f"the build must hold the token Secret and the TLS Secret, found keys {keys}")
     print("k8s_check: learner, Service, actors and evaluator fit together")
 
 

@@ -48,6 +48,11 @@ pub struct LearnerArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, value_name = "FILE", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Also serve the standard health service alone, in plain text and without the token,
+    /// on this address: for probes that speak no TLS (Kubernetes' gRPC probes) when the
+    /// learner serves TLS.
+    #[arg(long, value_name = "ADDR")]
+    pub health_listen: Option<SocketAddr>,
     /// Serve a --token-file without TLS on a non-loopback address: anyone on the network
     /// path can then read the token and the actors' secrets (only for a network you
     /// trust).
@@ -121,6 +126,15 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
         tls: match (&a.tls_cert, &a.tls_key) {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
+        },
+        health_port: match a.health_listen {
+            Some(addr) => {
+                let l = std::net::TcpListener::bind(addr)
+                    .with_context(|| format!("binding the health port {addr}"))?;
+                tracing::info!(addr = %l.local_addr()?, "health service alone, plain text");
+                Some(std::sync::Arc::new(l))
+            }
+            None => None,
         },
     };
     let d = &cfg.distributed;

@@ -30,9 +30,12 @@ spec:
             - name: IQRL_ROLE
               value: train
             - name: IQRL_LEARNER
-              value: http://iqrl-learner:50051
+              value: https://iqrl-learner:50051
             - name: IQRL_TOKEN_FILE
               value: /etc/iqrl/token/token
+            # The CA that signed the learner's certificate (for the name iqrl-learner).
+            - name: IQRL_TLS_CA
+              value: /etc/iqrl/tls/ca.pem
           resources:
             requests:
               cpu: "4"
@@ -43,8 +46,19 @@ spec:
             - name: token
               mountPath: /etc/iqrl/token
               readOnly: true
+            - name: tls
+              mountPath: /etc/iqrl/tls
+              readOnly: true
       volumes:
         - name: token
           secret:
             secretName: iqrl-token
             defaultMode: 0440
+        # Only the CA certificate: actors never see the learner's key.
+        - name: tls
+          secret:
+            secretName: iqrl-tls
+            defaultMode: 0440
+            items:
+              - key: ca.pem
+                path: ca.pem

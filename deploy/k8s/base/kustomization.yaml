@@ -1,5 +1,6 @@
 # iQRL on Kubernetes: one learner (GPU) and a fleet of CPU actors.
 #   head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n' > deploy/k8s/base/token
+#   deploy/bin/make-tls deploy/k8s/base      # ca.pem, tls.crt, tls.key for iqrl-learner
 #   kubectl apply -k deploy/k8s/base
 # Operations (scale, resume, progress): deploy/README.md.
 apiVersion: kustomize.config.k8s.io/v1beta1
@@ -25,6 +26,12 @@ secretGenerator:
   - name: iqrl-token
     files:
       - token
+  # TLS of the gRPC link, from the files deploy/bin/make-tls writes (not in git either).
+  - name: iqrl-tls
+    files:
+      - ca.pem
+      - tls.crt
+      - tls.key
 # Where the images come from (deploy/docker builds them).
 images:
   - name: iqrl-learner

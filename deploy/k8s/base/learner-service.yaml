@@ -1,4 +1,4 @@
-# The actors' address of the learner: http://iqrl-learner:50051. Headless, so DNS gives
+# The actors' address of the learner: https://iqrl-learner:50051. Headless, so DNS gives
 # the learner pod itself, and only once it is ready (gRPC health SERVING).
 apiVersion: v1
 kind: Service

@@ -46,30 +46,36 @@ spec:
               value: 0.0.0.0:50051
             - name: IQRL_TOKEN_FILE
               value: /etc/iqrl/token/token
-            # Plain text inside the cluster network: the kubelet's gRPC probes below
-            # cannot speak TLS. On a cluster network you do not trust, serve TLS
-            # (IQRL_TLS_CERT, IQRL_TLS_KEY from a Secret) and probe with an exec probe.
-            - name: IQRL_ALLOW_PLAINTEXT_TOKEN
-              value: "1"
+            # TLS on the gRPC port (the Secret iqrl-tls, from deploy/bin/make-tls).
+            - name: IQRL_TLS_CERT
+              value: /etc/iqrl/tls/tls.crt
+            - name: IQRL_TLS_KEY
+              value: /etc/iqrl/tls/tls.key
+            # The kubelet's gRPC probes speak neither TLS nor send the token: the health
+            # service alone, in plain text, on its own port.
+            - name: IQRL_HEALTH_LISTEN
+              value: 0.0.0.0:50052
           ports:
             - name: grpc
               containerPort: 50051
+            - name: health
+              containerPort: 50052
           # Ready = grpc.health.v1 answers SERVING for the learner's service (asked in
           # plaintext and without the token: the kubelet can send neither).
           readinessProbe:
             grpc:
-              port: 50051
+              port: 50052
               service: iqrl.v1.Learner
             periodSeconds: 5
             failureThreshold: 3
           startupProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 5
             failureThreshold: 120
           livenessProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 20
             failureThreshold: 6
           resources:
@@ -85,10 +91,17 @@ spec:
             - name: token
               mountPath: /etc/iqrl/token
               readOnly: true
+            - name: tls
+              mountPath: /etc/iqrl/tls
+              readOnly: true
       volumes:
         - name: token
           secret:
             secretName: iqrl-token
+            defaultMode: 0440
+        - name: tls
+          secret:
+            secretName: iqrl-tls
             defaultMode: 0440
   volumeClaimTemplates:
     - metadata:

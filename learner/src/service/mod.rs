@@ -214,8 +214,19 @@ pub async fn run<B: Backend>(
         tokio::time::sleep(shutdown_grace).await;
     };
     tracing::info!(tls = security.tls.is_some(), token = security.token.is_some(), "serving");
+    let health_only = match &security.health_port {
+        Some(l) => Some(
+            l.try_clone()
+                .and_then(|l| {
+                    l.set_nonblocking(true)?;
+                    tokio::net::TcpListener::from_std(l)
+                })
+                .map_err(|e| LearnerError::Service(format!("the health port: {e}")))?,
+        ),
+        None => None,
+    };
     let served = tokio::select! {
-        r = serve(listener, service, &security, (beat, watch_limits), stop) => r,
+        r = serve(listener, service, &security, (beat, watch_limits, health_only), stop) => r,
         _ = grace => {
             tracing::warn!(grace_s = shutdown_grace.as_secs_f64(), "connections still open: dropping them");
             Ok(())
@@ -269,6 +280,10 @@ pub struct Security {
     pub token: Option<String>,
     /// PEM certificate chain and private key: serve TLS (rustls).
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// A second, plaintext listener that serves only the health service: for probes
+    /// that can speak neither TLS nor send the token (Kubernetes' gRPC probes) when the
+    /// learner's port serves TLS.
+    pub health_port: Option<Arc<std::net::TcpListener>>,
 }
 
 /// The bearer-token check every learner RPC passes first. The standard health service
@@ -318,13 +333,19 @@ pub async fn serve(
     listener: tokio::net::TcpListener,
     service: LearnerService,
     security: &Security,
-    (beat, watch): (Arc<health::Heartbeat>, health::Watch),
+    (beat, watch, health_only): HealthSettings,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
     let check = TokenCheck::new(security.token.as_deref());
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
     let watcher = tokio::spawn(health::watch(health, beat, watch));
+    // The plaintext health-only port ends with the task (aborted below).
+    let health_server = health_only.map(|l| {
+        let incoming = tokio_stream::wrappers::TcpListenerStream::new(l);
+        let only_health = Server::builder().add_service(health_service.clone());
+        tokio::spawn(only_health.serve_with_incoming(incoming))
+    });
     let limits = service.limits().clone();
     let learner = LearnerServer::new(service)
         .max_decoding_message_size(limits.message_bytes)
@@ -345,8 +366,14 @@ pub async fn serve(
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await;
     watcher.abort();
+    if let Some(h) = health_server {
+        h.abort();
+    }
     served
 }
+
+/// The heartbeat health follows, when it turns, and the plaintext health-only listener.
+pub type HealthSettings = (Arc<health::Heartbeat>, health::Watch, Option<tokio::net::TcpListener>);
 
 #[cfg(test)]
 mod tests {

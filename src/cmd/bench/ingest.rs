@@ -3,7 +3,11 @@
 //! [`Link`] on its own thread, with acks and back-pressure), and the latency of a
 //! weights broadcast (dog-size acting weights) from publication to arrival at a
 //! subscriber. The learner thread does no learning updates here (no-op updates keep
-//! the rate limiter's accounting and trigger weight publication).
+//! the rate limiter's accounting and trigger weight publication). Acks are durable as
+//! in a real run (the ingest journal, fsynced, in a temporary directory; rotated every
+//! 64 episodes, as checkpoints would) unless `--no-journal`. For a soak run it also
+//! reports the process's resident memory over time and each chunk's ack latency (push
+//! to acknowledgement, seen by the pushing thread: an upper bound).
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -40,6 +44,12 @@ pub struct BenchIngestArgs {
     /// Publish weights every this many (no-op) updates, i.e. stored agent steps.
     #[arg(long, default_value_t = 20_000)]
     pub publish_every: u64,
+    /// Acknowledge at receipt, without the ingest journal.
+    #[arg(long)]
+    pub no_journal: bool,
+    /// Print the resident memory every this many seconds of the measurement (0: never).
+    #[arg(long, default_value_t = 0)]
+    pub rss_every: u64,
 }
 
 /// Runs the command.
@@ -80,8 +90,14 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     l.limiter = RateLimiter::new(1.0, 0, 1_000_000, 0);
     l.env_step_budget = u64::MAX;
     l.publish_every_updates = a.publish_every;
-    l.checkpoint_every_episodes = 0;
     l.log_every_updates = 0;
+    let journal = tempfile::tempdir()?;
+    if a.no_journal {
+        l.checkpoint_every_episodes = 0;
+    } else {
+        l.journal_dir = Some(journal.path().to_path_buf());
+        l.checkpoint_every_episodes = 64;
+    }
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
     let url = format!("http://{}", listener.local_addr()?);
@@ -137,19 +153,33 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     let mut actors = Vec::new();
     let acked: Arc<Vec<std::sync::atomic::AtomicU64>> =
         Arc::new((0..a.actors).map(|_| Default::default()).collect());
+    // Ack latencies (ms) of chunks pushed during the measurement.
+    let measuring = Arc::new(AtomicBool::new(false));
+    let ack_ms = Arc::new(Mutex::new(Vec::<f64>::new()));
     for i in 0..a.actors {
         let (opts, stop, acked) = (opts.clone(), stop.clone(), acked.clone());
+        let (measuring, ack_ms) = (measuring.clone(), ack_ms.clone());
         let (envs, steps) = (a.envs, a.chunk_steps);
         let req = register_request(Role::Train, envs);
         actors.push(std::thread::spawn(move || -> anyhow::Result<u64> {
             let (link, _) = Link::start(opts, req, true)?;
             let mut t = 0usize;
+            let (mut pushed, mut sent_at) = (0u64, std::collections::VecDeque::new());
             while !stop.load(Ordering::Relaxed) {
                 let segments = (0..envs)
                     .map(|e| synthetic_segment(e as u32, steps, t, episode, (od, ad), i))
                     .collect();
                 link.push(TransitionChunk { segments, ..Default::default() })?;
-                acked[i].store(link.acked().1, Ordering::SeqCst);
+                sent_at.push_back(Instant::now());
+                pushed += 1;
+                let (chunks, transitions) = link.acked();
+                while pushed - (sent_at.len() as u64) < chunks {
+                    let sent: Instant = sent_at.pop_front().expect("pushed before acked");
+                    if measuring.load(Ordering::Relaxed) {
+                        ack_ms.lock().expect("ok").push(sent.elapsed().as_secs_f64() * 1e3);
+                    }
+                }
+                acked[i].store(transitions, Ordering::SeqCst);
                 // Episodes of the task's length (500 agent steps at action repeat 2).
                 t = (t + steps) % episode;
             }
@@ -160,7 +190,15 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
     let count = || acked.iter().map(|c| c.load(Ordering::SeqCst)).sum::<u64>();
     let s0 = count();
     let t0 = Instant::now();
-    std::thread::sleep(Duration::from_secs(a.seconds));
+    measuring.store(true, Ordering::SeqCst);
+    let mut rss = vec![(0.0, rss_mib())];
+    while t0.elapsed() < Duration::from_secs(a.seconds) {
+        let next = if a.rss_every > 0 { a.rss_every } else { a.seconds };
+        let left = Duration::from_secs(a.seconds).saturating_sub(t0.elapsed());
+        std::thread::sleep(Duration::from_secs(next).min(left));
+        rss.push((t0.elapsed().as_secs_f64(), rss_mib()));
+    }
+    measuring.store(false, Ordering::SeqCst);
     let s1 = count();
     let dt = t0.elapsed().as_secs_f64();
     stop.store(true, Ordering::SeqCst);
@@ -178,13 +216,41 @@ pub fn run(a: BenchIngestArgs) -> anyhow::Result<()> {
         "bench ingest: task {} (obs {od}, act {ad}), {} actors x {} envs, chunks of {} steps",
         a.task, a.actors, a.envs, a.chunk_steps
     );
-    println!("stored transitions/s: {rate:.0} ({} in {dt:.1} s)", s1 - s0);
+    println!(
+        "stored transitions/s: {rate:.0} ({} in {dt:.1} s), acks {}",
+        s1 - s0,
+        if a.no_journal { "at receipt" } else { "durable (journal fsynced)" }
+    );
+    let mut acks = ack_ms.lock().expect("ok").clone();
+    acks.sort_by(f64::total_cmp);
+    let q = |p: f64| acks.get(((acks.len() as f64 * p) as usize).min(acks.len().max(1) - 1));
+    if let (Some(p50), Some(p99), Some(max)) = (q(0.5), q(0.99), acks.last()) {
+        println!(
+            "ack latency of {} chunks: median {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms",
+            acks.len()
+        );
+    }
+    if a.rss_every > 0 {
+        let series: Vec<String> = rss.iter().map(|(t, m)| format!("{t:.0}s {m:.0}")).collect();
+        println!("resident memory (MiB) over the measurement: {}", series.join(", "));
+    }
     println!(
         "weights broadcast ({:.2} MiB): {} versions, latency median {median:.1} ms, max {max:.1} ms",
         weights.len() as f64 / (1 << 20) as f64,
         lat.len()
     );
     Ok(())
+}
+
+/// This process's resident memory in MiB (`VmRSS` of /proc/self/status; NaN elsewhere).
+fn rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            let line = s.lines().find(|l| l.starts_with("VmRSS:"))?.to_string();
+            line.split_whitespace().nth(1)?.parse::<f64>().ok()
+        })
+        .map_or(f64::NAN, |kib| kib / 1024.0)
 }
 
 /// `n` steps of env `env` from step `t` of an `episode`-step episode; sizes `(obs, act)`.
