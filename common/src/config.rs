@@ -52,6 +52,11 @@ pub struct TrainConfig {
     pub utd: f64,
     /// Write a checkpoint every this many training episodes (0: only at the end).
     pub checkpoint_every_episodes: u32,
+    /// Also write one at the first episode end this many minutes after the last (0: off),
+    /// so that a run with long episodes loses at most this much work to a crash.
+    pub checkpoint_every_minutes: f64,
+    /// Checkpoints kept: the newest this many (0: all); only the newest holds the replay.
+    pub keep_checkpoints: u32,
 }
 
 /// `[td3]`: TD3 with n-step returns (paper Eq. 6 and 7, Table 2 "TD3").
@@ -315,6 +320,8 @@ impl Default for TrainConfig {
             eval_episodes: 10,
             utd: 1.0,
             checkpoint_every_episodes: 50,
+            checkpoint_every_minutes: 30.0,
+            keep_checkpoints: 3,
         }
     }
 }
@@ -497,6 +504,19 @@ impl Config {
         Ok(cfg)
     }
 
+    /// This config with `overrides` applied in order (no preset: the keys keep the values
+    /// they have unless overridden), validated.
+    pub fn with_overrides(&self, overrides: &[Override]) -> Result<Self> {
+        let mut value = toml::Value::try_from(self)
+            .map_err(|e| CommonError::Config(format!("internal: cannot serialise config: {e}")))?;
+        for o in overrides {
+            set_path(&mut value, &o.key, o.value.clone())?;
+        }
+        let cfg = Self::from_value(value)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
     /// The config as TOML, as written to `RUN_DIR/config.toml`.
     pub fn to_toml_string(&self) -> String {
         toml::to_string(self).expect("config always serialises")
@@ -543,6 +563,12 @@ impl Config {
         }
         if t.eval_every_episodes == 0 {
             return bad("train.eval_every_episodes", "must be at least 1".into());
+        }
+        if !(t.checkpoint_every_minutes >= 0.0 && t.checkpoint_every_minutes.is_finite()) {
+            return bad(
+                "train.checkpoint_every_minutes",
+                format!("must be 0 (off) or a positive number, got {}", t.checkpoint_every_minutes),
+            );
         }
         if !(t.utd > 0.0 && t.utd.is_finite()) {
             return bad("train.utd", format!("must be a positive number, got {}", t.utd));

@@ -43,6 +43,17 @@ pub trait BatchEnv {
     /// Steps every env with its row of `actions` (`K * action_dim`, within the bounds),
     /// each action repeated `spec().action_repeat` times.
     fn step(&mut self, actions: &[f32]) -> Result<StepBatch, EnvError>;
+    /// Between episodes: what the next resets depend on (the K environments' random
+    /// generators), as text for a checkpoint; `None` when resets depend on nothing that
+    /// changes (a resumed run then needs nothing restored).
+    fn rng_state(&self) -> Result<Option<String>, EnvError> {
+        Ok(None)
+    }
+    /// Restores what [`BatchEnv::rng_state`] returned, so that the next resets start the
+    /// same episodes as they would have in the process that saved it.
+    fn set_rng_state(&mut self, _state: &str) -> Result<(), EnvError> {
+        Err("this environment keeps no generator state to restore".into())
+    }
 }
 
 /// Actor id of the evaluation environments of the synchronous trainer and `iqrl eval`

@@ -79,6 +79,11 @@ impl RunDir {
         })
     }
 
+    /// Replaces the run's `config.toml` (a resumed run whose budget was extended).
+    pub fn write_config(&self, cfg: &Config) -> Result<()> {
+        write_atomic(&self.config_path(), cfg.to_toml_string().as_bytes())
+    }
+
     /// Creates (if missing) `checkpoints/`, `tb/` and `logs/`.
     pub fn make_folders(&self) -> Result<()> {
         for d in [self.root.clone(), self.checkpoints_dir(), self.tb_dir(), self.logs_dir()] {

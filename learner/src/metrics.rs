@@ -50,7 +50,7 @@ pub mod tensorboard;
 
 use std::sync::Mutex;
 
-pub use csv_log::CsvLog;
+pub use csv_log::{truncate_after, CsvLog};
 pub use progress::{Progress, ProgressMode};
 pub use tensorboard::EventWriter;
 

@@ -286,8 +286,8 @@ fn resumed_agent_continues_the_noise_stream() {
     let mut r = replay(&cfg);
     let mut a = agent_after_three_updates(&cfg, &mut r);
     let dir = tempfile::tempdir().unwrap();
-    let path =
-        iqrl_learner::checkpoint::save(dir.path(), &mut a, &serde_json::json!({}), None).unwrap();
+    let path = iqrl_learner::checkpoint::save(dir.path(), &mut a, &serde_json::json!({}), None, 0)
+        .unwrap();
     let sa: Vec<_> = (0..2).map(|_| a.update(&mut r).unwrap().values()).collect();
     // A new agent reseeds libtorch's generator; loading must bring the saved state back.
     let mut b = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
@@ -310,7 +310,7 @@ fn checkpoint_round_trip_restores_networks_and_optimisers() {
     let mut a = agent_after_three_updates(&cfg, &mut r);
     let dir = tempfile::tempdir().unwrap();
     let extra = serde_json::json!({"env_step": 42});
-    let path = iqrl_learner::checkpoint::save(dir.path(), &mut a, &extra, Some(&r)).unwrap();
+    let path = iqrl_learner::checkpoint::save(dir.path(), &mut a, &extra, Some(&r), 0).unwrap();
     assert_eq!(iqrl_learner::checkpoint::latest(dir.path()).unwrap().unwrap(), path);
     let mut b = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     let (back, rb) = iqrl_learner::checkpoint::load(&path, &mut b).unwrap();

@@ -83,38 +83,30 @@ impl LoadedPolicy {
     }
 }
 
-/// `checkpoints/ckpt-<N>` for `--checkpoint N`, else the one `checkpoints/latest` names.
+/// The newest checkpoint at update count N for `--checkpoint N`, else the one
+/// `checkpoints/latest` names.
 fn find_checkpoint(run: &RunDir, which: Option<u64>) -> anyhow::Result<PathBuf> {
     let dir = run.checkpoints_dir();
+    let all = checkpoint::list(&dir)?;
     let available = || -> String {
-        let mut names: Vec<String> = std::fs::read_dir(&dir)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter_map(|e| e.file_name().into_string().ok())
-            .filter_map(|n| n.strip_prefix("ckpt-").map(|s| s.trim_start_matches('0').to_string()))
-            .map(|s| if s.is_empty() { "0".into() } else { s })
-            .collect();
-        names.sort_by_key(|s| s.parse::<u64>().unwrap_or(0));
-        if names.is_empty() {
+        let mut counts: Vec<String> = all.iter().map(|e| e.updates.to_string()).collect();
+        counts.dedup();
+        if counts.is_empty() {
             "none".into()
         } else {
-            names.join(", ")
+            counts.join(", ")
         }
     };
     let path = match which {
-        Some(n) => {
-            let p = dir.join(format!("ckpt-{n:010}"));
-            if !p.is_dir() {
-                bail!(
-                    "{} has no checkpoint {n} (checkpoints are named by update count; \
-                     available: {})",
-                    run.root().display(),
-                    available()
-                );
-            }
-            p
-        }
+        Some(n) => match all.iter().rev().find(|e| e.updates == n) {
+            Some(e) => e.path.clone(),
+            None => bail!(
+                "{} has no checkpoint {n} (checkpoints are named by update count; \
+                 available: {})",
+                run.root().display(),
+                available()
+            ),
+        },
         None => match checkpoint::latest(&dir)? {
             Some(p) if p.is_dir() => p,
             Some(p) => bail!(

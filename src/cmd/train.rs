@@ -1,15 +1,28 @@
 //! `iqrl train`: the synchronous trainer (paper Algorithm 1 in one process) on
 //! dm_control: K = `system.envs_per_actor` training environments (actor 0 of the run's
-//! seeds) and one evaluation environment per `train.eval_episodes`.
+//! seeds) and one evaluation environment per `train.eval_episodes`. `--resume RUN_DIR`
+//! continues an interrupted run from its latest checkpoint, with the config stored there.
 
+use anyhow::{bail, Context};
 use clap::Args;
 use iqrl_actor::env::VecEnv;
-use iqrl_common::config::Override;
+use iqrl_common::config::{Config, Override};
 use iqrl_common::env::{env_seeds, EVAL_ACTOR_ID};
 use iqrl_common::rundir::RunDir;
 use iqrl_learner::sync_trainer::SyncTrainer;
 
 use super::ConfigFlags;
+
+/// The keys `--set` may change on `--resume`: the budget, checkpoint cadence and
+/// retention, and logging. Every other key would make the continued run a different
+/// run from the one its checkpoint belongs to.
+const RESUME_KEYS: &[&str] = &[
+    "train.env_steps",
+    "train.checkpoint_every_episodes",
+    "train.checkpoint_every_minutes",
+    "train.keep_checkpoints",
+    "system.log_every_updates",
+];
 
 /// Flags of this command.
 #[derive(Debug, Args)]
@@ -17,14 +30,18 @@ pub struct TrainArgs {
     #[command(flatten)]
     config: ConfigFlags,
     /// Run seed (same as `--set train.seed=S`).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     seed: Option<u64>,
     /// Environment steps to train for (same as `--set train.env_steps=N`).
     #[arg(long)]
     env_steps: Option<u64>,
     /// Write the run here instead of `runs/<task>-s<seed>-<time>/`.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", conflicts_with = "resume")]
     run_dir: Option<std::path::PathBuf>,
+    /// Continue the run in RUN_DIR from its latest checkpoint, with its `config.toml`
+    /// (`--set` may change only the budget, checkpointing and logging keys).
+    #[arg(long, value_name = "RUN_DIR")]
+    resume: Option<std::path::PathBuf>,
 }
 
 /// Runs the command.
@@ -39,15 +56,48 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             value: toml::Value::Integer(n as i64),
         });
     }
-    let cfg = a.config.resolve(&extra)?;
-    let run = RunDir::create(&cfg, a.run_dir.as_deref())?;
+    let (cfg, run) = match &a.resume {
+        Some(dir) => {
+            if a.config.task.is_some() || a.config.config.is_some() {
+                bail!("--resume takes the run's own config.toml; drop --task and --config");
+            }
+            let mut overrides = a.config.set.clone();
+            overrides.extend(extra);
+            let run = RunDir::open(dir)?;
+            let cfg = resume_config(run.read_config()?, &overrides)?;
+            run.write_config(&cfg)?;
+            (cfg, run)
+        }
+        None => {
+            let cfg = a.config.resolve(&extra)?;
+            let run = RunDir::create(&cfg, a.run_dir.as_deref())?;
+            (cfg, run)
+        }
+    };
     crate::logfile::attach(&run.log_path("train"))?;
     println!("RUN_DIR {}", run.root().display());
     let t = &cfg.train;
     let env = VecEnv::new(&t.task, cfg.system.envs_per_actor, t.seed, 0, t.action_repeat)?;
     let eval_seeds = env_seeds(t.seed, EVAL_ACTOR_ID, t.eval_episodes.max(1) as usize);
     let eval_env = VecEnv::with_seeds(&t.task, &eval_seeds, t.action_repeat)?;
-    let mut trainer = SyncTrainer::new(cfg, run, env, eval_env)?;
+    let mut trainer = match a.resume {
+        Some(_) => {
+            let root = run.root().display().to_string();
+            let trainer = SyncTrainer::resume(cfg.clone(), run, env, eval_env)
+                .with_context(|| format!("resuming {root}"))?;
+            if trainer.env_step() >= cfg.train.env_steps {
+                bail!(
+                    "{root} is complete ({} of train.env_steps = {} env steps); pass \
+                     --env-steps N with a larger N to train on",
+                    trainer.env_step(),
+                    cfg.train.env_steps
+                );
+            }
+            println!("RESUMED at env_step {}", trainer.env_step());
+            trainer
+        }
+        None => SyncTrainer::new(cfg, run, env, eval_env)?,
+    };
     let evals = trainer.run()?;
     if let Some(last) = evals.last() {
         println!(
@@ -57,4 +107,54 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     }
     println!("RUN_DIR {}", trainer.run_dir().root().display());
     Ok(())
+}
+
+/// The run's stored config with `overrides` applied; a key outside [`RESUME_KEYS`] is
+/// an error naming it, and each changed value is logged.
+fn resume_config(stored: Config, overrides: &[Override]) -> anyhow::Result<Config> {
+    if let Some(o) = overrides.iter().find(|o| !RESUME_KEYS.contains(&o.key.as_str())) {
+        bail!(
+            "`{}` cannot change on --resume: the checkpoint was trained with the run's \
+             config.toml, and a continued run must be the same run; keys that may change: {}",
+            o.key,
+            RESUME_KEYS.join(", ")
+        );
+    }
+    let cfg = stored.with_overrides(overrides)?;
+    if cfg != stored {
+        tracing::warn!(
+            overrides = ?overrides.iter().map(|o| format!("{}={}", o.key, o.value)).collect::<Vec<_>>(),
+            "--resume: the run's config.toml is updated with these values"
+        );
+    }
+    Ok(cfg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resume_takes_only_budget_checkpoint_and_logging_keys() {
+        let stored = Config::default();
+        let ok: Vec<Override> =
+            ["train.env_steps=5000", "system.log_every_updates=7", "train.keep_checkpoints=0"]
+                .iter()
+                .map(|s| s.parse().unwrap())
+                .collect();
+        let cfg = resume_config(stored.clone(), &ok).unwrap();
+        assert_eq!(
+            (cfg.train.env_steps, cfg.system.log_every_updates, cfg.train.keep_checkpoints),
+            (5000, 7, 0)
+        );
+        assert_eq!((cfg.td3, cfg.train.seed), (stored.td3.clone(), stored.train.seed));
+        for bad in ["td3.lr=0.1", "train.seed=2", "train.task=cartpole-balance"] {
+            let err = resume_config(stored.clone(), &[bad.parse().unwrap()]).unwrap_err();
+            let msg = format!("{err:#}");
+            assert!(msg.contains(bad.split('=').next().unwrap()), "{msg}");
+            assert!(msg.contains("cannot change on --resume"), "{msg}");
+        }
+        let err = resume_config(stored, &["train.env_steps=-1".parse().unwrap()]).unwrap_err();
+        assert!(format!("{err:#}").contains("env_steps"), "{err:#}");
+    }
 }

@@ -10,6 +10,8 @@ get_observation inserts them, which is also what the authors' flatten uses), eac
 value raveled in C order, float64 -> float32 by numpy rounding.
 """
 
+import json
+
 import numpy as np
 from absl import logging as absl_logging
 from dm_control import suite
@@ -115,6 +117,37 @@ class Batch:
                 self.terminated[i] = 0.0
                 self.truncated[i] = 0.0
         return self.out
+
+    def rng_state(self):
+        """JSON of each env's task generator (what its next reset draws from)."""
+        states = []
+        for env in self.envs:
+            name, keys, pos, has_gauss, cached = env.task.random.get_state()
+            states.append(
+                {
+                    "name": name,
+                    "keys": [int(k) for k in keys],
+                    "pos": int(pos),
+                    "has_gauss": int(has_gauss),
+                    "cached_gaussian": float(cached),
+                }
+            )
+        return json.dumps(states)
+
+    def set_rng_state(self, text):
+        """Restores what rng_state() returned (between episodes)."""
+        states = json.loads(text)
+        if len(states) != len(self.envs):
+            raise ValueError(
+                f"generator state of {len(states)} environments given to {len(self.envs)}"
+            )
+        for env, s in zip(self.envs, states):
+            keys = np.array(s["keys"], dtype=np.uint32)
+            env.task.random.set_state(
+                (s["name"], keys, s["pos"], s["has_gauss"], s["cached_gaussian"])
+            )
+        self.ended = [True] * len(self.envs)
+        return ""
 
     def render(self, i, height, width, camera_id):
         """RGB frame (height x width x 3 uint8, as bytes) of env i's current state."""

@@ -134,6 +134,34 @@ impl VecEnv {
         Ok(batch)
     }
 
+    /// The K environments' task generators (numpy `RandomState`s, which every reset
+    /// draws the initial state from) as JSON; restored by [`VecEnv::set_rng_state`].
+    pub fn rng_state(&self) -> Result<String> {
+        self.call_text("rng_state", ())
+    }
+
+    /// Sets the K generators to a state [`VecEnv::rng_state`] returned (of as many
+    /// environments); call it between episodes.
+    pub fn set_rng_state(&mut self, state: &str) -> Result<()> {
+        self.call_text("set_rng_state", (state,)).map(|_| ())
+    }
+
+    /// Calls a method of the helper's `Batch` that returns a string.
+    fn call_text<A>(&self, method: &str, args: A) -> Result<String>
+    where
+        A: for<'py> pyo3::call::PyCallArgs<'py>,
+    {
+        let task = &self.spec.task;
+        python::with_helper(|py, _| {
+            let out = self
+                .batch
+                .bind(py)
+                .call_method1(method, args)
+                .map_err(|e| python::py_err(py, task, e))?;
+            out.extract::<String>().map_err(|e| python::py_err(py, task, e.into()))
+        })
+    }
+
     /// Renders env `env_index`'s current state from camera 0.
     pub fn render(&self, env_index: usize, height: usize, width: usize) -> Result<Frame> {
         self.render_camera(env_index, height, width, 0)
@@ -245,6 +273,14 @@ impl BatchEnv for VecEnv {
 
     fn step(&mut self, actions: &[f32]) -> Result<StepBatch, EnvError> {
         Ok(VecEnv::step(self, actions)?)
+    }
+
+    fn rng_state(&self) -> Result<Option<String>, EnvError> {
+        Ok(Some(VecEnv::rng_state(self)?))
+    }
+
+    fn set_rng_state(&mut self, state: &str) -> Result<(), EnvError> {
+        Ok(VecEnv::set_rng_state(self, state)?)
     }
 }
 

@@ -76,6 +76,35 @@ impl CsvLog {
     }
 }
 
+/// Cuts the CSV file at `path` (if any) after its last row whose `env_step` is at most
+/// `env_step`, in place: a resumed run drops the rows its killed predecessor wrote after
+/// the checkpoint it resumes from, so that no row appears twice. Returns the rows dropped.
+/// Rows are in `env_step` order; a torn last line (a kill mid-write) is dropped too.
+pub fn truncate_after(path: &Path, env_step: u64) -> Result<usize> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(io_err(path, e)),
+    };
+    let mut keep = 0usize;
+    let mut dropped = 0usize;
+    for (i, line) in text.split_inclusive('\n').enumerate() {
+        let whole = line.ends_with('\n');
+        let step = line.split(',').next().and_then(|s| s.parse::<u64>().ok());
+        let kept = whole && (i == 0 || step.is_some_and(|s| s <= env_step));
+        if kept && dropped == 0 {
+            keep += line.len();
+        } else {
+            dropped += 1;
+        }
+    }
+    if dropped > 0 {
+        let f = OpenOptions::new().write(true).open(path).map_err(|e| io_err(path, e))?;
+        f.set_len(keep as u64).and_then(|_| f.sync_all()).map_err(|e| io_err(path, e))?;
+    }
+    Ok(dropped)
+}
+
 /// Whole numbers without a fraction, others in Rust's shortest round-trip form;
 /// NaN and infinities as `nan`, `inf`, `-inf` (what pandas and numpy parse).
 fn format_value(v: f64) -> String {
@@ -113,5 +142,19 @@ mod tests {
         log.row(6000, &[("episode", 3.0), ("return_mean", 0.25)]).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();
         assert_eq!(text, "env_step,episode,return_mean\n2000,1,12.5\n4000,2,nan\n6000,3,0.25\n");
+    }
+
+    #[test]
+    fn truncate_after_keeps_rows_up_to_the_step_and_drops_a_torn_line() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("eval.csv");
+        assert_eq!(truncate_after(&p, 5).unwrap(), 0, "no file, nothing to do");
+        std::fs::write(&p, "env_step,x\n1000,1\n2000,2\n2000,3\n3000,4\n40").unwrap();
+        assert_eq!(truncate_after(&p, 2000).unwrap(), 2);
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "env_step,x\n1000,1\n2000,2\n2000,3\n");
+        assert_eq!(truncate_after(&p, 9000).unwrap(), 0);
+        let mut log = CsvLog::open(&p).unwrap();
+        log.row(3000, &[("x", 5.0)]).unwrap();
+        assert!(std::fs::read_to_string(&p).unwrap().ends_with("2000,3\n3000,5\n"));
     }
 }

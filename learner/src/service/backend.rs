@@ -66,6 +66,8 @@ pub struct AgentBackend {
     explore: iqrl_common::config::ExploreConfig,
     random_episodes: u64,
     run: iqrl_common::rundir::RunDir,
+    /// `train.keep_checkpoints`.
+    keep_checkpoints: usize,
 }
 
 impl AgentBackend {
@@ -96,7 +98,9 @@ impl AgentBackend {
             explore: cfg.explore.clone(),
             random_episodes: cfg.train.random_episodes as u64,
             run: run.clone(),
+            keep_checkpoints: cfg.train.keep_checkpoints as usize,
         };
+        crate::checkpoint::remove_stale_temporaries(&run.checkpoints_dir())?;
         let state = if resume { Some(me.restore()?) } else { None };
         Ok((me, state))
     }
@@ -155,7 +159,13 @@ impl Backend for AgentBackend {
         let extra: serde_json::Value =
             serde_json::from_str(service).expect("the service state is JSON");
         let dir = self.run.checkpoints_dir();
-        crate::checkpoint::save(&dir, &mut self.agent, &extra, Some(&self.replay))?;
+        crate::checkpoint::save(
+            &dir,
+            &mut self.agent,
+            &extra,
+            Some(&self.replay),
+            self.keep_checkpoints,
+        )?;
         Ok(())
     }
 

@@ -100,6 +100,7 @@ impl Settings {
             env_step_budget: t.env_steps,
             publish_every_updates: d.publish_every_updates,
             checkpoint_every_episodes: t.checkpoint_every_episodes as u64,
+            checkpoint_every_minutes: t.checkpoint_every_minutes,
             log_every_updates: cfg.system.log_every_updates,
             register_template: RegisterReply {
                 run_seed: t.seed,

@@ -76,6 +76,8 @@ pub struct LoopSettings {
     pub publish_every_updates: u64,
     /// Checkpoint every this many training episodes (0: only at the end).
     pub checkpoint_every_episodes: u64,
+    /// And at the first episode end this many minutes after the last checkpoint (0: off).
+    pub checkpoint_every_minutes: f64,
     /// Log training statistics every this many updates.
     pub log_every_updates: u64,
     /// Filled into registration replies.
@@ -103,7 +105,8 @@ pub struct LearnerLoop<B: Backend> {
     publish: watch::Sender<Published>,
     train_log: Option<TrainLog>,
     last_status: Instant,
-    last_ckpt_episodes: u64,
+    /// When the next checkpoint is due.
+    cadence: crate::checkpoint::Cadence,
     /// When this process's loop started (`wall_s` of train.csv).
     started: Instant,
     /// A new run (not resumed): it checkpoints before serving, so that a crash at any
@@ -138,7 +141,11 @@ impl<B: Backend> LearnerLoop<B> {
             // A state saved before actors had secrets.
             st.actor_key = super::identity::ActorKeys::generate_hex();
         }
-        let last_ckpt_episodes = st.episodes;
+        let cadence = crate::checkpoint::Cadence::new(
+            s.checkpoint_every_episodes,
+            s.checkpoint_every_minutes,
+            st.episodes,
+        );
         let open = st.open_streams.iter().map(|&k| (k, true)).collect();
         Self {
             backend,
@@ -149,7 +156,7 @@ impl<B: Backend> LearnerLoop<B> {
             publish,
             train_log,
             last_status: Instant::now() - Duration::from_secs(10),
-            last_ckpt_episodes,
+            cadence,
             started: Instant::now(),
             fresh,
             journal: None,
@@ -262,8 +269,7 @@ impl<B: Backend> LearnerLoop<B> {
                 };
                 self.unsent.push(Answer::Insert(reply, r));
             }
-            let every = self.s.checkpoint_every_episodes;
-            if every > 0 && self.st.episodes >= self.last_ckpt_episodes + every {
+            if self.cadence.due(self.st.episodes, Instant::now()) {
                 self.checkpoint()?;
             }
             self.answer()?;
@@ -405,7 +411,7 @@ impl<B: Backend> LearnerLoop<B> {
         if let Some(j) = self.journal.as_mut() {
             j.rotate(self.st.journal_epoch)?;
         }
-        self.last_ckpt_episodes = self.st.episodes;
+        self.cadence.mark(self.st.episodes);
         tracing::info!(
             episodes = self.st.episodes,
             env_steps = self.st.env_steps,

@@ -3,18 +3,25 @@
 //! RNG, the caller's counters (`extra`, e.g. env steps and episodes), optionally the
 //! replay buffer.
 //!
-//! Layout of one checkpoint `CKPT_DIR/ckpt-<updates>/`:
-//! `networks.safetensors` (tensor names `<role>/<parameter>`, roles as
-//! [`crate::agent::Agent::stores`]), `optimisers.safetensors` (`<role>/m.<param>`,
-//! `<role>/v.<param>`), `state.json`, and `replay.bin` when asked for. It is written to
-//! a temporary folder, every file fsynced, then renamed into place; `CKPT_DIR/latest`
-//! (replaced by rename too) names the newest one. A crash leaves either the old or the
-//! new checkpoint, never half of one.
+//! Layout of one checkpoint `CKPT_DIR/ckpt-<updates>/` (`ckpt-<updates>-<n>/` for the
+//! n-th one written at an update count that already has one, e.g. every checkpoint
+//! before learning starts): `networks.safetensors` (tensor names `<role>/<parameter>`,
+//! roles as [`crate::agent::Agent::stores`]), `optimisers.safetensors`
+//! (`<role>/m.<param>`, `<role>/v.<param>`), `state.json`, and `replay.bin` when asked
+//! for. It is written to a temporary folder, every file fsynced, then renamed to a name
+//! no existing checkpoint has; then `CKPT_DIR/latest` (replaced by rename too) names it.
+//! So nothing `latest` names is ever removed or overwritten: a crash at any point leaves
+//! `latest` naming a whole checkpoint. Then retention ([`files`]) keeps the newest
+//! `keep` checkpoints and the replay in the newest only.
 //!
 //! libtorch's own RNG (exploration and smoothing noise) is saved too (its CPU generator,
 //! and the CUDA one when the agent runs there), so a resumed agent continues the same
 //! noise stream; a checkpoint written before these were saved reseeds it with
 //! `seed + updates` instead.
+
+mod files;
+
+pub use files::{latest, list, remove_stale_temporaries, Cadence, Entry};
 
 use std::collections::HashMap;
 use std::fs;
@@ -49,6 +56,42 @@ struct State {
     torch_rng_cuda: String,
 }
 
+/// A ChaCha8 generator's position, as checkpoints store it (the word position is a
+/// decimal string: JSON numbers do not hold 128 bits).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RngState {
+    /// The seed.
+    pub seed: [u8; 32],
+    /// The stream.
+    pub stream: u64,
+    /// The word position, decimal.
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// Where `rng` stands.
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// A generator at this position.
+    pub fn restore(&self) -> Result<ChaCha8Rng> {
+        use rand::SeedableRng;
+        let mut r = ChaCha8Rng::from_seed(self.seed);
+        r.set_stream(self.stream);
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|e| LearnerError::Checkpoint(format!("rng_word_pos: {e}")))?;
+        r.set_word_pos(pos);
+        Ok(r)
+    }
+}
+
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -64,30 +107,32 @@ fn unhex(s: &str) -> Result<Vec<u8>> {
         .collect()
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
     move |source| LearnerError::Io { path: path.display().to_string(), source }
 }
 
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut f = fs::File::create(path).map_err(io(path))?;
     f.write_all(bytes).map_err(io(path))?;
     f.sync_all().map_err(io(path))
 }
 
-fn sync_dir(path: &Path) -> Result<()> {
+pub(crate) fn sync_dir(path: &Path) -> Result<()> {
     fs::File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
-/// Writes a checkpoint of `agent` (and `replay` if given) under `dir`; returns its path.
+/// Writes a checkpoint of `agent` (and `replay` if given) under `dir`, points `latest`
+/// at it, then keeps the newest `keep` checkpoints (0: all) and the replay only in the
+/// newest; returns its path.
 pub fn save(
     dir: &Path,
     agent: &mut Agent,
     extra: &serde_json::Value,
     replay: Option<&ReplayBuffer>,
+    keep: usize,
 ) -> Result<PathBuf> {
     fs::create_dir_all(dir).map_err(io(dir))?;
-    let name = format!("ckpt-{:010}", agent.updates());
-    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
+    let tmp = dir.join(format!(".tmp-ckpt-{:010}-{}", agent.updates(), std::process::id()));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
@@ -125,13 +170,13 @@ pub fn save(
         d @ Device::Cuda(_) => hex(&torch_ext::rng_state(d)?),
         _ => String::new(),
     };
-    let rng: &ChaCha8Rng = agent.rng_mut();
+    let rng = RngState::of(agent.rng_mut());
     let state = State {
         updates,
         optimiser_steps: steps,
-        rng_seed: rng.get_seed(),
-        rng_stream: rng.get_stream(),
-        rng_word_pos: rng.get_word_pos().to_string(),
+        rng_seed: rng.seed,
+        rng_stream: rng.stream,
+        rng_word_pos: rng.word_pos,
         config,
         extra: extra.clone(),
         torch_rng_cpu,
@@ -140,36 +185,29 @@ pub fn save(
     let json = serde_json::to_vec_pretty(&state).expect("state serialises");
     write_synced(&tmp.join("state.json"), &json)?;
     sync_dir(&tmp)?;
-    let fin = dir.join(&name);
-    if fin.exists() {
-        fs::remove_dir_all(&fin).map_err(io(&fin))?;
-    }
-    fs::rename(&tmp, &fin).map_err(io(&fin))?;
-    let latest_tmp = dir.join(".latest.tmp");
-    write_synced(&latest_tmp, name.as_bytes())?;
-    fs::rename(&latest_tmp, dir.join("latest")).map_err(io(dir))?;
-    sync_dir(dir)?;
+    let fin = files::install(dir, &tmp, updates)?;
+    files::point_latest(dir, &fin)?;
+    files::retain(dir, keep)?;
     Ok(fin)
 }
 
-/// The newest checkpoint under `dir` (from `dir/latest`), if any.
-pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
-    let p = dir.join("latest");
-    if !p.exists() {
-        return Ok(None);
-    }
-    let name = fs::read_to_string(&p).map_err(io(&p))?;
-    Ok(Some(dir.join(name.trim())))
+fn read_state(path: &Path) -> Result<State> {
+    let sp = path.join("state.json");
+    let text = fs::read(&sp).map_err(io(&sp))?;
+    serde_json::from_slice(&text)
+        .map_err(|e| LearnerError::Checkpoint(format!("{}: {e}", sp.display())))
+}
+
+/// The caller's `extra` of the checkpoint at `path`, without loading anything else.
+pub fn read_extra(path: &Path) -> Result<serde_json::Value> {
+    Ok(read_state(path)?.extra)
 }
 
 /// Restores `agent` from the checkpoint at `path`; returns the caller's `extra` and the
 /// replay buffer if the checkpoint holds one. The agent must have been built with the
 /// same network settings (a mismatch is an error naming the tensor).
 pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option<ReplayBuffer>)> {
-    let sp = path.join("state.json");
-    let text = fs::read(&sp).map_err(io(&sp))?;
-    let state: State = serde_json::from_slice(&text)
-        .map_err(|e| LearnerError::Checkpoint(format!("{}: {e}", sp.display())))?;
+    let state = read_state(path)?;
     let np = path.join("networks.safetensors");
     let nets = weights::decode(&fs::read(&np).map_err(io(&np))?)?;
     for (role, vs) in agent.stores() {
@@ -196,18 +234,12 @@ pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option
         opt.load_state(&mine, step).map_err(LearnerError::Checkpoint)?;
     }
     agent.set_updates(state.updates);
-    {
-        use rand::SeedableRng;
-        let rng = agent.rng_mut();
-        let mut r = ChaCha8Rng::from_seed(state.rng_seed);
-        r.set_stream(state.rng_stream);
-        let pos: u128 = state
-            .rng_word_pos
-            .parse()
-            .map_err(|e| LearnerError::Checkpoint(format!("rng_word_pos: {e}")))?;
-        r.set_word_pos(pos);
-        *rng = r;
+    *agent.rng_mut() = RngState {
+        seed: state.rng_seed,
+        stream: state.rng_stream,
+        word_pos: state.rng_word_pos.clone(),
     }
+    .restore()?;
     tch::manual_seed((agent.config().train.seed + state.updates) as i64);
     if !state.torch_rng_cpu.is_empty() {
         torch_ext::set_rng_state(Device::Cpu, &unhex(&state.torch_rng_cpu)?)?;

@@ -12,14 +12,18 @@
 //!    batch, one row of `eval.csv` (the row at the end of the random episodes is the
 //!    "start of training" row, before any update);
 //! 3. once the random episodes are done: `agent steps x K x train.utd` updates;
-//! 4. every `train.checkpoint_every_episodes` episodes: a checkpoint.
+//! 4. every `train.checkpoint_every_episodes` episodes, and at the first episode end
+//!    `train.checkpoint_every_minutes` after the last one: a checkpoint, replay included.
 //!
 //! After the last episode: a final evaluation (unless step 2 just did one) and a
-//! checkpoint. On CPU the same seed gives the same `eval.csv`.
+//! checkpoint. On CPU the same seed gives the same `eval.csv`, and so does a run
+//! interrupted and continued from its latest checkpoint ([`SyncTrainer::resume`]).
 //!
 //! The trainer is generic over [`BatchEnv`]: the binary hands it dm_control
 //! (`iqrl_actor::env::VecEnv`), K training environments of actor 0 and one evaluation
 //! environment per evaluation episode, seeded `env_seed(seed, EVAL_ACTOR_ID, i)`.
+
+mod resume;
 
 use std::time::Instant;
 
@@ -31,6 +35,7 @@ use iqrl_common::env::{mean_std, run_episodes, BatchEnv};
 use iqrl_common::rundir::RunDir;
 
 use crate::agent::{replay_window, Agent, UpdateStats};
+use crate::checkpoint::{remove_stale_temporaries, Cadence};
 use crate::diagnostics::{diagnose, diagnostic_batch, LatentDiagnostics};
 use crate::error::{LearnerError, Result};
 use crate::metrics::{Progress, RunLogger};
@@ -65,6 +70,13 @@ pub struct SyncTrainer<E: BatchEnv> {
     env_step: u64,
     episode: u64,
     last_stats: Option<UpdateStats>,
+    /// The last update's statistics as a resumed checkpoint held them (until this
+    /// process has made an update of its own).
+    restored_stats: Option<Vec<(String, f64)>>,
+    /// The latest episode's evaluation has run and no update followed it.
+    evaluated_last: bool,
+    /// When the next checkpoint is due.
+    cadence: Cadence,
     evals: Vec<EvalRow>,
     started: Instant,
     /// The live progress line (a log line every 30 s when stderr is no terminal).
@@ -92,9 +104,12 @@ impl<E: BatchEnv> SyncTrainer<E> {
             spec.action_dim,
             replay_window(&cfg),
         );
+        remove_stale_temporaries(&run.checkpoints_dir())?;
         let logger = RunLogger::new(&run)?;
         let t = &cfg.train;
         let progress = Progress::new(t.env_steps);
+        let cadence =
+            Cadence::new(t.checkpoint_every_episodes as u64, t.checkpoint_every_minutes, 0);
         Ok(Self {
             rng: ChaCha8Rng::seed_from_u64(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7),
             cfg,
@@ -107,6 +122,9 @@ impl<E: BatchEnv> SyncTrainer<E> {
             env_step: 0,
             episode: 0,
             last_stats: None,
+            restored_stats: None,
+            evaluated_last: false,
+            cadence,
             evals: Vec::new(),
             started: Instant::now(),
             progress,
@@ -123,7 +141,12 @@ impl<E: BatchEnv> SyncTrainer<E> {
         &self.agent
     }
 
-    /// Evaluations so far.
+    /// Environment steps collected so far.
+    pub fn env_step(&self) -> u64 {
+        self.env_step
+    }
+
+    /// Evaluations so far (by this process).
     pub fn evals(&self) -> &[EvalRow] {
         &self.evals
     }
@@ -131,13 +154,12 @@ impl<E: BatchEnv> SyncTrainer<E> {
     /// Trains until `train.env_steps`; returns every evaluation.
     pub fn run(&mut self) -> Result<Vec<EvalRow>> {
         let t = self.cfg.train.clone();
-        let mut evaluated_now = false;
         while self.env_step < t.env_steps {
             let agent_steps = self.collect_episode()?;
-            evaluated_now = false;
+            self.evaluated_last = false;
             if self.episode.is_multiple_of(t.eval_every_episodes as u64) {
                 self.evaluate()?;
-                evaluated_now = true;
+                self.evaluated_last = true;
             }
             if self.episode >= t.random_episodes as u64 {
                 let k = self.env.num_envs() as f64;
@@ -148,19 +170,19 @@ impl<E: BatchEnv> SyncTrainer<E> {
                         self.log_train(&stats)?;
                     }
                     self.last_stats = Some(stats);
+                    self.restored_stats = None;
                     self.progress.update(self.env_step, self.agent.updates());
                 }
                 if n > 0 {
-                    evaluated_now = false;
+                    self.evaluated_last = false;
                 }
             }
             self.progress.update(self.env_step, self.agent.updates());
-            let every = t.checkpoint_every_episodes as u64;
-            if every > 0 && self.episode.is_multiple_of(every) {
+            if self.cadence.due(self.episode, Instant::now()) {
                 self.checkpoint()?;
             }
         }
-        if !evaluated_now {
+        if !self.evaluated_last {
             self.evaluate()?;
         }
         self.checkpoint()?;
@@ -253,11 +275,7 @@ impl<E: BatchEnv> SyncTrainer<E> {
         ];
         let diag = row.diagnostics.clone().unwrap_or_else(LatentDiagnostics::empty);
         cols.extend(diag.columns());
-        let stats: Vec<(&str, f64)> = match &self.last_stats {
-            Some(s) => s.values(),
-            None => UpdateStats::nan_values(),
-        };
-        cols.extend(stats.into_iter().map(|(n, v)| (n.to_string(), v)));
+        cols.extend(self.last_stats_values());
         let refs: Vec<(&str, f64)> = cols.iter().map(|(n, v)| (n.as_str(), *v)).collect();
         self.logger.eval(self.env_step, &refs)?;
         self.progress.set_eval_return(mean);
@@ -284,10 +302,29 @@ impl<E: BatchEnv> SyncTrainer<E> {
         self.logger.train(self.env_step, &cols)
     }
 
+    /// The last update's statistics as `(name, value)`; NaN before any update.
+    fn last_stats_values(&self) -> Vec<(String, f64)> {
+        match (&self.last_stats, &self.restored_stats) {
+            (Some(s), _) => s.values().into_iter().map(|(n, v)| (n.to_string(), v)).collect(),
+            (None, Some(v)) => v.clone(),
+            (None, None) => {
+                UpdateStats::nan_values().into_iter().map(|(n, v)| (n.to_string(), v)).collect()
+            }
+        }
+    }
+
+    /// Everything a resumed run needs (the trainer's counters and generators, the
+    /// environments' generators, agent and replay), written atomically.
     fn checkpoint(&mut self) -> Result<()> {
-        let extra = serde_json::json!({ "env_step": self.env_step, "episode": self.episode });
-        let path =
-            crate::checkpoint::save(&self.run.checkpoints_dir(), &mut self.agent, &extra, None)?;
+        let extra = self.resume_state()?;
+        let path = crate::checkpoint::save(
+            &self.run.checkpoints_dir(),
+            &mut self.agent,
+            &extra,
+            Some(&self.replay),
+            self.cfg.train.keep_checkpoints as usize,
+        )?;
+        self.cadence.mark(self.episode);
         tracing::debug!(path = %path.display(), "checkpoint");
         Ok(())
     }

@@ -1,0 +1,171 @@
+//! `iqrl train --resume`: the real binary as child processes, real dm_control, real
+//! files, a real SIGKILL.
+//!
+//! Run A trains cartpole-balance (seed 3, tiny networks, 8 episodes = 8000 env steps)
+//! uninterrupted. Run B, the same command, is killed with SIGKILL once it has written a
+//! checkpoint and an evaluation row after it (so that the resumed run must drop that
+//! row), temporaries of a killed checkpoint writer are planted beside its checkpoints,
+//! and B is resumed. B's `eval.csv` must then equal A's exactly, byte for byte: on CPU
+//! with one libtorch thread every number is a deterministic function of what the
+//! checkpoint restores (networks, optimisers, both generators, replay, counters, the
+//! environments' generators), so any difference means something was not restored.
+//! `train.csv` must equal A's too, but for `wall_s`. Retention keeps two checkpoints,
+//! the replay only in the newest, and the planted temporaries are gone.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const ENV_STEPS: u64 = 8000;
+
+const SETS: &[&str] = &[
+    "encoder.latent_dim=16",
+    "encoder.mlp_dims=[32]",
+    "encoder.dynamics_mlp_dims=[32]",
+    "td3.mlp_dims=[32,32]",
+    "td3.batch_size=32",
+    "td3.n_step=3",
+    "train.random_episodes=1",
+    "train.eval_every_episodes=1",
+    "train.eval_episodes=2",
+    "train.checkpoint_every_episodes=2",
+    "train.keep_checkpoints=2",
+    "explore.decay_episodes=4",
+    "system.log_every_updates=25",
+    "system.device=cpu",
+    "system.torch_threads=1",
+];
+
+fn train_cmd(dir: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["train", "--task", "cartpole-balance", "--seed", "3", "--env-steps"])
+        .arg(ENV_STEPS.to_string())
+        .arg("--run-dir")
+        .arg(dir);
+    for s in SETS {
+        cmd.args(["--set", s]);
+    }
+    cmd
+}
+
+fn resume_cmd(dir: &Path, sets: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.arg("train").arg("--resume").arg(dir);
+    for s in sets {
+        cmd.args(["--set", s]);
+    }
+    cmd
+}
+
+fn run_ok(mut cmd: Command) -> String {
+    let out = cmd.output().expect("iqrl runs");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "iqrl failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+fn run_err(mut cmd: Command) -> String {
+    let out = cmd.output().expect("iqrl runs");
+    assert!(!out.status.success(), "expected a refusal: {}", String::from_utf8_lossy(&out.stdout));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// `env_step` of the checkpoint `latest` names, once it is readable.
+fn latest_env_step(ckpts: &Path) -> Option<u64> {
+    let name = std::fs::read_to_string(ckpts.join("latest")).ok()?;
+    let text = std::fs::read_to_string(ckpts.join(name.trim()).join("state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["extra"]["env_step"].as_u64()
+}
+
+/// `env_step` of each whole row of a CSV file.
+fn row_steps(csv: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(csv).unwrap_or_default();
+    text.split_inclusive('\n')
+        .skip(1)
+        .filter(|l| l.ends_with('\n'))
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .collect()
+}
+
+/// `train.csv` without its `wall_s` column.
+fn without_wall_time(csv: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let wall = header.iter().position(|c| *c == "wall_s").expect("train.csv has wall_s");
+    text.lines()
+        .map(|l| {
+            let mut cells: Vec<&str> = l.split(',').collect();
+            cells.remove(wall);
+            cells.join(",")
+        })
+        .collect()
+}
+
+#[test]
+fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    run_ok(train_cmd(&a));
+
+    // B: killed after a checkpoint with an evaluation row written past it.
+    let mut child =
+        train_cmd(&b).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("iqrl starts");
+    let ckpts = b.join("checkpoints");
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let killed_at = loop {
+        if let Some(step) = latest_env_step(&ckpts) {
+            if row_steps(&b.join("eval.csv")).iter().any(|&s| s > step) {
+                child.kill().unwrap();
+                break step;
+            }
+        }
+        assert!(child.try_wait().unwrap().is_none(), "run B ended before it could be killed");
+        assert!(Instant::now() < deadline, "run B wrote no checkpoint in 10 minutes");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert!(!child.wait().unwrap().success(), "B was killed, not finished");
+    let step = latest_env_step(&ckpts).unwrap();
+    assert!(step < ENV_STEPS, "killed before the end (checkpoint at {killed_at}, latest {step})");
+    let past = row_steps(&b.join("eval.csv")).into_iter().filter(|&s| s > step).count();
+    eprintln!("killed with the latest checkpoint at env_step {step}, {past} eval rows after it");
+
+    // What a writer killed mid-checkpoint leaves.
+    std::fs::create_dir_all(ckpts.join(".tmp-ckpt-0000000123-999999")).unwrap();
+    std::fs::write(ckpts.join(".tmp-ckpt-0000000123-999999/state.json"), "{}").unwrap();
+    std::fs::write(ckpts.join(".latest.tmp"), "ckpt-0000000123").unwrap();
+
+    // Only the budget, checkpointing and logging may change on --resume.
+    let err = run_err(resume_cmd(&b, &["td3.lr=0.1"]));
+    assert!(err.contains("`td3.lr` cannot change on --resume"), "{err}");
+
+    let out = run_ok(resume_cmd(&b, &[]));
+    assert!(out.contains(&format!("RESUMED at env_step {step}")), "{out}");
+
+    let (ea, eb) = (std::fs::read_to_string(a.join("eval.csv")).unwrap(), b.join("eval.csv"));
+    assert_eq!(ea.lines().count() as u64, 1 + ENV_STEPS / 1000, "{ea}");
+    assert_eq!(ea, std::fs::read_to_string(eb).unwrap(), "eval.csv of A vs the resumed B");
+    assert_eq!(without_wall_time(&a.join("train.csv")), without_wall_time(&b.join("train.csv")));
+
+    // Retention: two checkpoints, the replay in the newest only; the temporaries gone.
+    let mut names: Vec<String> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    let dirs: Vec<&String> = names.iter().filter(|n| n.starts_with("ckpt-")).collect();
+    assert_eq!(names.len(), 3, "two checkpoints and latest: {names:?}");
+    let latest = std::fs::read_to_string(ckpts.join("latest")).unwrap();
+    assert_eq!(dirs[1], latest.trim(), "{names:?}");
+    assert!(ckpts.join(dirs[1]).join("replay.bin").is_file());
+    assert!(!ckpts.join(dirs[0]).join("replay.bin").exists());
+    assert!(ckpts.join(dirs[0]).join("networks.safetensors").is_file());
+
+    // A finished run has nothing left to do unless its budget grows.
+    let err = run_err(resume_cmd(&b, &[]));
+    assert!(err.contains("is complete"), "{err}");
+}
