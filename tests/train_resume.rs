@@ -147,7 +147,8 @@ fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
     assert!(out.contains(&format!("RESUMED at env_step {step}")), "{out}");
 
     let (ea, eb) = (std::fs::read_to_string(a.join("eval.csv")).unwrap(), b.join("eval.csv"));
-    assert_eq!(ea.lines().count() as u64, 1 + ENV_STEPS / 1000, "{ea}");
+    // A header, one row per episode, and the final evaluation after the last updates.
+    assert_eq!(ea.lines().count() as u64, 2 + ENV_STEPS / 1000, "{ea}");
     assert_eq!(ea, std::fs::read_to_string(eb).unwrap(), "eval.csv of A vs the resumed B");
     assert_eq!(without_wall_time(&a.join("train.csv")), without_wall_time(&b.join("train.csv")));
 
