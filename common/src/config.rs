@@ -52,8 +52,8 @@ pub struct TrainConfig {
     pub utd: f64,
     /// Write a checkpoint every this many training episodes (0: only at the end).
     pub checkpoint_every_episodes: u32,
-    /// Also write one at the first episode end this many minutes after the last (0: off),
-    /// so that a run with long episodes loses at most this much work to a crash.
+    /// Also write one once this many minutes have passed since the last (0: off; the
+    /// synchronous trainer at the next episode end), so a crash loses little more work.
     pub checkpoint_every_minutes: f64,
     /// Checkpoints kept: the newest this many (0: all); only the newest holds the replay.
     pub keep_checkpoints: u32,

@@ -338,3 +338,30 @@ fn checkpoint_round_trip_restores_networks_and_optimisers() {
     let obs = Tensor::randn([5, 7], (Kind::Float, Device::Cpu));
     assert!(pi.act(&obs, 0.0).allclose(&a.act_tensor(&obs, 0.0), 1e-6, 1e-6, false));
 }
+
+#[test]
+fn checkpoints_at_one_update_count_get_their_own_names_and_the_newest_k_are_kept() {
+    let _guard = lock();
+    let cfg = small_cfg();
+    let r = replay(&cfg);
+    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // Before learning starts every checkpoint is at update 0.
+    let paths: Vec<_> = (0..3)
+        .map(|i| {
+            let extra = serde_json::json!({ "i": i });
+            iqrl_learner::checkpoint::save(dir.path(), &mut a, &extra, Some(&r), 2).unwrap()
+        })
+        .collect();
+    let names: Vec<_> = paths.iter().map(|p| p.file_name().unwrap().to_owned()).collect();
+    assert_eq!(names, ["ckpt-0000000000", "ckpt-0000000000-2", "ckpt-0000000000-3"]);
+    assert!(!paths[0].exists(), "keep = 2");
+    assert!(!paths[1].join("replay.bin").exists() && paths[2].join("replay.bin").is_file());
+    let latest = iqrl_learner::checkpoint::latest(dir.path()).unwrap().unwrap();
+    assert_eq!(latest, paths[2]);
+    let mut b = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let (extra, rb) = iqrl_learner::checkpoint::load(&latest, &mut b).unwrap();
+    assert_eq!((extra, rb.is_some()), (serde_json::json!({ "i": 2 }), true));
+    let (extra, rb) = iqrl_learner::checkpoint::load(&paths[1], &mut b).unwrap();
+    assert_eq!((extra, rb.is_none()), (serde_json::json!({ "i": 1 }), true));
+}

@@ -248,3 +248,32 @@ async fn acknowledged_chunks_survive_a_crash_through_the_journal() {
     assert_eq!(after.actors[&me.id].stored, 10, "{after:?}");
     assert_eq!(after.duplicate_chunks, 1, "{after:?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_checkpoint_is_due_by_time_as_well_as_by_episodes() {
+    // Episodes do not trigger checkpoints here (`checkpoint_every_episodes = 0`); time
+    // does, once `checkpoint_every_minutes` has passed since the last one (here 6 ms).
+    let mut written = Vec::new();
+    for minutes in [0.0, 0.0001] {
+        let limits = Limits { allowed: u64::MAX, ..Default::default() };
+        let learner = Learner::start_with(limits, None, |s| {
+            s.learner_loop.checkpoint_every_minutes = minutes;
+        })
+        .await;
+        let mut c = learner.client().await;
+        let me = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+        let mut s = Stream::open(&mut c).await;
+        for seq in 0..2 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            // Mid-episode, then the episode's end.
+            assert_eq!(s.acked(chunk(&me, 2 * seq, 3, true, false)).await, 2 * seq);
+            assert_eq!(s.acked(chunk(&me, 2 * seq + 1, 2, false, true)).await, 2 * seq + 1);
+        }
+        written.push(learner.probe.checkpoints.load(Ordering::SeqCst));
+        s.close().await;
+        learner.finish().await;
+    }
+    // Off: only the checkpoint a new run writes before it serves.
+    assert_eq!(written[0], 1, "{written:?}");
+    assert!(written[1] >= written[0] + 2, "one at least per 20 ms wait: {written:?}");
+}

@@ -76,7 +76,7 @@ pub struct LoopSettings {
     pub publish_every_updates: u64,
     /// Checkpoint every this many training episodes (0: only at the end).
     pub checkpoint_every_episodes: u64,
-    /// And at the first episode end this many minutes after the last checkpoint (0: off).
+    /// And once this many minutes have passed since the last checkpoint (0: off).
     pub checkpoint_every_minutes: f64,
     /// Log training statistics every this many updates.
     pub log_every_updates: u64,
