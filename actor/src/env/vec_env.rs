@@ -158,7 +158,7 @@ impl VecEnv {
                 .bind(py)
                 .call_method1(method, args)
                 .map_err(|e| python::py_err(py, task, e))?;
-            out.extract::<String>().map_err(|e| python::py_err(py, task, e.into()))
+            out.extract::<String>().map_err(|e| python::py_err(py, task, e))
         })
     }
 
