@@ -151,14 +151,28 @@ impl VecEnv {
     where
         A: for<'py> pyo3::call::PyCallArgs<'py>,
     {
-        let task = &self.spec.task;
+        self.call_with(method, args, |py, out| {
+            out.extract::<String>().map_err(|e| python::py_err(py, &self.spec.task, e))
+        })
+    }
+
+    /// Calls a method of the helper's `Batch`; `read` takes what it returned.
+    fn call_with<A, R>(
+        &self,
+        method: &str,
+        args: A,
+        read: impl for<'py> FnOnce(Python<'py>, &Bound<'py, PyAny>) -> Result<R>,
+    ) -> Result<R>
+    where
+        A: for<'py> pyo3::call::PyCallArgs<'py>,
+    {
         python::with_helper(|py, _| {
             let out = self
                 .batch
                 .bind(py)
                 .call_method1(method, args)
-                .map_err(|e| python::py_err(py, task, e))?;
-            out.extract::<String>().map_err(|e| python::py_err(py, task, e))
+                .map_err(|e| python::py_err(py, &self.spec.task, e))?;
+            read(py, &out)
         })
     }
 
@@ -209,13 +223,8 @@ impl VecEnv {
         let task = &self.spec.task;
         let k = self.num_envs;
         let want = k * self.spec.obs_dim + 3 * k;
-        python::with_helper(|py, _| {
-            let out = self
-                .batch
-                .bind(py)
-                .call_method1(method, args)
-                .map_err(|e| python::py_err(py, task, e))?;
-            let buf = PyBuffer::<f32>::get(&out).map_err(|e| python::py_err(py, task, e))?;
+        self.call_with(method, args, |py, out| {
+            let buf = PyBuffer::<f32>::get(out).map_err(|e| python::py_err(py, task, e))?;
             if buf.item_count() != want {
                 return Err(ActorError::Python {
                     task: task.clone(),

@@ -191,6 +191,14 @@ pub fn save(
     Ok(fin)
 }
 
+/// The tensors named `<role>/<name>`, by `<name>`.
+fn of_role(all: &HashMap<String, Tensor>, role: &str) -> HashMap<String, Tensor> {
+    let prefix = format!("{role}/");
+    all.iter()
+        .filter_map(|(n, t)| n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone())))
+        .collect()
+}
+
 fn read_state(path: &Path) -> Result<State> {
     let sp = path.join("state.json");
     let text = fs::read(&sp).map_err(io(&sp))?;
@@ -211,25 +219,12 @@ pub fn load(path: &Path, agent: &mut Agent) -> Result<(serde_json::Value, Option
     let np = path.join("networks.safetensors");
     let nets = weights::decode(&fs::read(&np).map_err(io(&np))?)?;
     for (role, vs) in agent.stores() {
-        let prefix = format!("{role}/");
-        let mine: HashMap<String, Tensor> = nets
-            .iter()
-            .filter_map(|(n, t)| {
-                n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone()))
-            })
-            .collect();
-        weights::copy_into(vs, &mine)?;
+        weights::copy_into(vs, &of_role(&nets, role))?;
     }
     let op = path.join("optimisers.safetensors");
     let opts = weights::decode(&fs::read(&op).map_err(io(&op))?)?;
     for (role, opt) in agent.optimisers_mut() {
-        let prefix = format!("{role}/");
-        let mine: HashMap<String, Tensor> = opts
-            .iter()
-            .filter_map(|(n, t)| {
-                n.strip_prefix(&prefix).map(|s| (s.to_string(), t.shallow_clone()))
-            })
-            .collect();
+        let mine = of_role(&opts, role);
         let step = state.optimiser_steps.get(role).copied().unwrap_or(0);
         opt.load_state(&mine, step).map_err(LearnerError::Checkpoint)?;
     }
