@@ -63,10 +63,10 @@ impl<E: BatchEnv> SyncTrainer<E> {
     /// (`config.toml`, with at most settings changed that do not change what is
     /// learned), `env` and `eval_env` freshly made as [`SyncTrainer::new`] takes them.
     /// Rows that the interrupted process wrote to `eval.csv` and `train.csv` after that
-    /// checkpoint are dropped (they will be written again).
+    /// checkpoint are dropped (they will be written again), and what a killed checkpoint
+    /// writer left is removed (by [`SyncTrainer::new`]).
     pub fn resume(cfg: Config, run: RunDir, env: E, eval_env: E) -> Result<Self> {
         let dir = run.checkpoints_dir();
-        checkpoint::remove_stale_temporaries(&dir)?;
         let path = checkpoint::latest(&dir)?.ok_or_else(|| {
             LearnerError::Checkpoint(format!(
                 "{} holds no checkpoint to resume from (a run writes one every \
