@@ -273,7 +273,7 @@ async fn a_checkpoint_is_due_by_time_as_well_as_by_episodes() {
         s.close().await;
         learner.finish().await;
     }
-    // Off: only the checkpoint a new run writes before it serves.
-    assert_eq!(written[0], 1, "{written:?}");
-    assert!(written[1] >= written[0] + 2, "one at least per 20 ms wait: {written:?}");
+    // Off: none (a learner without a run directory writes no first checkpoint).
+    assert_eq!(written[0], 0, "{written:?}");
+    assert!(written[1] >= 2, "one at least per 20 ms wait: {written:?}");
 }
