@@ -111,6 +111,19 @@ pub fn run_episodes<E: BatchEnv>(
     }
 }
 
+/// The return columns of an `eval.csv` row, in its order: `return_mean`, `return_std`,
+/// `return_min`, `return_max`, `episodes` (the number of returns).
+pub fn return_columns(returns: &[f64]) -> [(&'static str, f64); 5] {
+    let (mean, std) = mean_std(returns);
+    [
+        ("return_mean", mean),
+        ("return_std", std),
+        ("return_min", returns.iter().cloned().fold(f64::INFINITY, f64::min)),
+        ("return_max", returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max)),
+        ("episodes", returns.len() as f64),
+    ]
+}
+
 /// Mean and population standard deviation (NaN for no values).
 pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len() as f64;

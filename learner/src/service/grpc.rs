@@ -246,7 +246,7 @@ impl Learner for LearnerService {
         if let Some(j) = r.returns.iter().position(|x| !x.is_finite()) {
             return Err(Status::invalid_argument(format!("returns[{j}]: not a finite number")));
         }
-        let (mean, std) = iqrl_common::env::mean_std(&r.returns);
+        let (mean, _) = iqrl_common::env::mean_std(&r.returns);
         tracing::info!(
             env_step = r.version_env_step,
             version = r.weights_version,
@@ -255,14 +255,9 @@ impl Learner for LearnerService {
         );
         // The synchronous trainer's eval.csv columns, in its order, then the version.
         let extra = self.ask(|reply| Command::EvalColumns { reply }).await??;
-        let mut cols: Vec<(String, f64)> = vec![
-            ("episode".into(), r.episodes as f64),
-            ("return_mean".into(), mean),
-            ("return_std".into(), std),
-            ("return_min".into(), r.returns.iter().cloned().fold(f64::INFINITY, f64::min)),
-            ("return_max".into(), r.returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max)),
-            ("episodes".into(), r.returns.len() as f64),
-        ];
+        let mut cols: Vec<(String, f64)> = vec![("episode".into(), r.episodes as f64)];
+        let returns = iqrl_common::env::return_columns(&r.returns);
+        cols.extend(returns.map(|(k, v)| (k.to_string(), v)));
         cols.extend(extra);
         cols.push(("weights_version".into(), r.weights_version as f64));
         let sink = self.eval_sink.clone();

@@ -253,7 +253,6 @@ impl<E: BatchEnv> SyncTrainer<E> {
         let agent = &self.agent;
         let returns = run_episodes(&mut self.eval_env, |obs| Ok(agent.act(obs, 0.0)), |_| Ok(()))
             .map_err(LearnerError::Env)?;
-        let k = returns.len();
         let (mean, std) = mean_std(&returns);
         let n = diagnostic_batch(&self.agent);
         let diagnostics = diagnose(&self.agent, &self.replay, n, &mut self.rng)?;
@@ -264,15 +263,10 @@ impl<E: BatchEnv> SyncTrainer<E> {
             return_std: std,
             diagnostics,
         };
-        let mut cols: Vec<(String, f64)> = vec![
-            ("episode".into(), row.episode as f64),
-            ("return_mean".into(), mean),
-            ("return_std".into(), std),
-            ("return_min".into(), returns.iter().cloned().fold(f64::INFINITY, f64::min)),
-            ("return_max".into(), returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max)),
-            ("episodes".into(), k as f64),
-            ("updates".into(), self.agent.updates() as f64),
-        ];
+        let mut cols: Vec<(String, f64)> = vec![("episode".into(), row.episode as f64)];
+        let return_cols = iqrl_common::env::return_columns(&returns);
+        cols.extend(return_cols.map(|(k, v)| (k.to_string(), v)));
+        cols.push(("updates".into(), self.agent.updates() as f64));
         let diag = row.diagnostics.clone().unwrap_or_else(LatentDiagnostics::empty);
         cols.extend(diag.columns());
         cols.extend(self.last_stats_values());
