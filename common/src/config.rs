@@ -254,6 +254,9 @@ pub struct DistributedConfig {
     /// Seconds the learner waits, once the budget is spent, for an evaluation of the
     /// final weights before it stops (0: stop at once).
     pub wait_final_eval: u64,
+    /// Most actors (train and eval) one run registers: each is remembered for the run's
+    /// life, in memory, `status.json` and every checkpoint.
+    pub max_actors: u64,
     /// Most environments one actor may register (at most 65536: a replay stream key
     /// holds the env index in 16 bits).
     pub max_envs_per_actor: u32,
@@ -386,6 +389,7 @@ impl Default for DistributedConfig {
             chunk_steps: 50,
             window: 4,
             wait_final_eval: 0,
+            max_actors: 10_000,
             max_envs_per_actor: 1024,
             max_chunk_steps: 1 << 16,
             max_chunk_segments: 8192,
@@ -662,6 +666,7 @@ impl Config {
             ("distributed.publish_every_updates", n.publish_every_updates),
             ("distributed.chunk_steps", n.chunk_steps as u64),
             ("distributed.window", n.window as u64),
+            ("distributed.max_actors", n.max_actors),
             ("distributed.max_envs_per_actor", n.max_envs_per_actor as u64),
             ("distributed.max_chunk_steps", n.max_chunk_steps),
             ("distributed.max_chunk_segments", n.max_chunk_segments),

@@ -2,8 +2,9 @@
 //! on loopback, a fake learning backend with a real replay buffer), driven through the
 //! generated gRPC client of `proto/` alone. One case per kind of attack: acting for
 //! another actor's id, ids never handed out, oversized and malformed requests,
-//! evaluation reports from non-evaluators, chunks that could be stored half, and idle
-//! streams at shutdown. Each asserts the named status, that nothing refused changed a
+//! evaluation reports from non-evaluators, chunks that could be stored half, idle
+//! streams at shutdown, registrations beyond `max_actors`, and a flood of refused
+//! oversized requests (the process's memory stays flat). Each asserts the named status, that nothing refused changed a
 //! stored count, and (where it applies) that an honest actor is served meanwhile.
 
 mod service_support;
@@ -317,4 +318,72 @@ async fn stopping_ends_idle_streams_within_seconds() {
     learner.finish().await;
     assert!(t0.elapsed() < Duration::from_secs(5), "stopped after {:?}", t0.elapsed());
     assert!(!matches!(idle.next().await, Ok(Some(_))), "the idle stream ended");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_registers_at_most_max_actors() {
+    let learner =
+        Learner::start_with(Limits::default(), None, |s| s.learner_loop.max_actors = 3).await;
+    let mut c = learner.client().await;
+    let first = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    register(&mut c, request(Role::Train, 0, 0)).await;
+    register(&mut c, request(Role::Eval, 0, 0)).await;
+    let e = c.register(request(Role::Train, 0, 0)).await.unwrap_err();
+    assert_refusal(&e, Code::ResourceExhausted, &["actor_id", "distributed.max_actors"], &[]);
+    // A known actor comes back (a reconnect) and is served.
+    assert_eq!(register(&mut c, first.again(Role::Train, 0)).await.actor_id, first.id);
+    let st = learner.finish().await;
+    assert_eq!((st.actors.len(), st.next_actor_id), (3, 4), "{st:?}");
+}
+
+/// This process's resident memory in MiB.
+fn rss_mib() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap();
+    let line = s.lines().find(|l| l.starts_with("VmRSS:")).unwrap();
+    line.split_whitespace().nth(1).unwrap().parse::<f64>().unwrap() / 1024.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_refused_requests_leaves_memory_flat_and_the_honest_actor_served() {
+    let limits = RequestLimits { message_bytes: 64 << 10, ..RequestLimits::default() };
+    let learner = Learner::start_with(Limits::default(), None, |s| s.limits = limits).await;
+    let mut c = learner.client().await;
+    let honest = Who::of(&register(&mut c, request(Role::Train, 0, 0)).await);
+    let mut s = Stream::open(&mut c).await;
+    assert_eq!(s.acked(chunk(&honest, 0, 3, true, false)).await, 0);
+    // Chunks of 1 MiB against a 64 KiB limit, each on a stream of its own, and
+    // registrations with a 100 KiB task name.
+    let mut flooder = learner.client().await;
+    let big = |seq| {
+        let mut ch = chunk(&honest, seq, 1, false, false);
+        ch.segments[0].next_obs = vec![0.5; (1 << 20) / 4];
+        ch
+    };
+    let mut before = 0.0;
+    for round in 0..250u64 {
+        if round == 50 {
+            before = rss_mib(); // after allocator and connection warm-up
+        }
+        let e = refused(&mut flooder, big(1)).await;
+        assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+        let long = RegisterRequest { task: "x".repeat(100 << 10), ..request(Role::Train, 0, 0) };
+        assert!(flooder.register(long).await.is_err());
+        if round % 50 == 0 {
+            // The honest actor is served meanwhile.
+            assert_eq!(
+                s.acked(chunk(&honest, 1 + round / 50, 2, false, false)).await,
+                1 + round / 50
+            );
+        }
+    }
+    let grown = rss_mib() - before;
+    // 200 refused MiB-size messages went through: none of them is kept.
+    assert!(grown < 64.0, "memory grew by {grown:.0} MiB over 200 refused 1 MiB chunks");
+    s.close().await;
+    let st = learner.finish().await;
+    assert_eq!(
+        (st.agent_steps, st.actors.len()),
+        (3 + 5 * 2, 1),
+        "refusals stored nothing: {st:?}"
+    );
 }

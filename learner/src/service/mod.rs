@@ -116,6 +116,7 @@ impl Settings {
             },
             status_path: run.as_ref().map(|r| r.root().join("status.json")),
             journal_dir: run.as_ref().filter(|_| d.durable_acks).map(RunDir::checkpoints_dir),
+            max_actors: d.max_actors,
             heartbeat: Default::default(),
         };
         Self {

@@ -82,6 +82,8 @@ pub struct LoopSettings {
     pub log_every_updates: u64,
     /// Filled into registration replies.
     pub register_template: RegisterReply,
+    /// Most actors the run registers (`distributed.max_actors`).
+    pub max_actors: u64,
     /// Where `status.json` goes (updated every second or so), if anywhere.
     pub status_path: Option<std::path::PathBuf>,
     /// Where the ingest journal goes (the checkpoint directory): acks are sent once what

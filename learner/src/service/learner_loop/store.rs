@@ -36,10 +36,19 @@ impl<B: Backend> LearnerLoop<B> {
                 "actor_id: this run has no id left to hand out",
             ));
         }
+        let fresh = !self.st.actors.contains_key(&id);
+        let most = self.s.max_actors;
+        if fresh && self.st.actors.len() as u64 >= most {
+            return Err(crate::service::validate::over(
+                "actor_id",
+                format!("a new actor beyond the {} registered", self.st.actors.len()),
+                most,
+                "max_actors",
+            ));
+        }
         // A reconnect may come to a learner resumed from a checkpoint that never saw
         // this id: ids up to it are reserved so they are not handed out again.
         self.st.next_actor_id = self.st.next_actor_id.max(id + 1);
-        let fresh = !self.st.actors.contains_key(&id);
         let rec = self.st.actors.entry(id).or_default();
         if !fresh && rec.eval != eval {
             return Err(Status::permission_denied(format!(
