@@ -21,7 +21,8 @@ pub struct PlotArgs {
     /// Output file; `.png` or `.svg`.
     #[arg(long, default_value = "plot.png")]
     out: PathBuf,
-    /// Published curves to draw beside the runs, a CSV with columns
+    /// Reference curves to draw beside the runs (published peers, or runs of another
+    /// implementation), a CSV with columns
     /// `task,method,env_step,return_mean` (e.g. bench/reference/peers.csv).
     #[arg(long, value_name = "CSV")]
     reference: Option<PathBuf>,

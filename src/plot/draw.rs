@@ -169,7 +169,7 @@ fn draw_panel<DB: DrawingBackend>(
             .draw_series(LineSeries::new(points.iter().copied(), color.mix(0.6).stroke_width(1)))?;
         chart
             .draw_series(points.iter().map(|&p| TriangleMarker::new(p, 5, color.filled())))?
-            .label(format!("{method} (published)"))
+            .label(format!("{method} (reference)"))
             .legend(move |(x, y)| TriangleMarker::new((x + 9, y), 5, color.filled()));
     }
     if any {
