@@ -246,17 +246,16 @@ impl Learner for LearnerService {
         if let Some(j) = r.returns.iter().position(|x| !x.is_finite()) {
             return Err(Status::invalid_argument(format!("returns[{j}]: not a finite number")));
         }
-        let (mean, _) = iqrl_common::env::mean_std(&r.returns);
+        let returns = iqrl_common::env::return_columns(&r.returns);
         tracing::info!(
             env_step = r.version_env_step,
             version = r.weights_version,
-            return_mean = mean,
+            return_mean = returns[0].1,
             "evaluation"
         );
         // The synchronous trainer's eval.csv columns, in its order, then the version.
         let extra = self.ask(|reply| Command::EvalColumns { reply }).await??;
         let mut cols: Vec<(String, f64)> = vec![("episode".into(), r.episodes as f64)];
-        let returns = iqrl_common::env::return_columns(&r.returns);
         cols.extend(returns.map(|(k, v)| (k.to_string(), v)));
         cols.extend(extra);
         cols.push(("weights_version".into(), r.weights_version as f64));

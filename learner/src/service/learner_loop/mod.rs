@@ -393,11 +393,11 @@ impl<B: Backend> LearnerLoop<B> {
             Status::unavailable(format!("the learner cannot write its journal: {e}"))
         };
         for a in self.unsent.drain(..) {
-            match (a, &committed) {
-                (Answer::Insert(tx, r), Ok(())) => drop(tx.send(r)),
-                (Answer::Register(tx, r), Ok(())) => drop(tx.send(r)),
-                (Answer::Insert(tx, _), Err(e)) => drop(tx.send(Err(refusal(e)))),
-                (Answer::Register(tx, _), Err(e)) => drop(tx.send(Err(refusal(e)))),
+            // Unless the journal holds it, nothing is acknowledged.
+            let failed = committed.as_ref().err().map(refusal);
+            match a {
+                Answer::Insert(tx, r) => drop(tx.send(failed.map_or(r, Err))),
+                Answer::Register(tx, r) => drop(tx.send(failed.map_or(r, Err))),
             }
         }
         committed
