@@ -29,7 +29,11 @@ pub struct LearnerArgs {
     /// Write the address actually bound to this file (for `--listen 127.0.0.1:0`).
     #[arg(long, value_name = "FILE")]
     pub addr_file: Option<PathBuf>,
-    /// Shorthand for `--set train.env_steps=N`.
+    /// Run seed (same as `--set train.seed=S`).
+    #[arg(long, conflicts_with = "resume")]
+    pub seed: Option<u64>,
+    /// Environment steps to train for (same as `--set train.env_steps=N`; with
+    /// `--resume`, a larger budget continues the run).
     #[arg(long)]
     pub env_steps: Option<u64>,
     /// Run directory to create (default: under system.runs_dir).
@@ -104,7 +108,8 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
          loopback, or pass --allow-plaintext-token on a network you trust",
         a.listen
     );
-    let flags = a.distributed_overrides();
+    let mut flags = a.distributed_overrides();
+    flags.extend(a.env_steps.map(|n| integer_override("train.env_steps", n)));
     let (cfg, run, resumed) = match &a.resume {
         Some(dir) => {
             let run = RunDir::open(dir)?;
@@ -113,7 +118,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
         }
         None => {
             let mut extra = flags;
-            extra.extend(a.env_steps.map(|n| integer_override("train.env_steps", n)));
+            extra.extend(a.seed.map(|s| integer_override("train.seed", s)));
             let cfg = a.cfg.resolve(&extra)?;
             let run = RunDir::create(&cfg, a.run_dir.as_deref())?;
             (cfg, run, false)

@@ -49,6 +49,9 @@ pub struct LocalArgs {
     /// Environments per train actor.
     #[arg(long, default_value_t = 1)]
     pub envs: usize,
+    /// Run seed (same as `--set train.seed=S`).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Env-step budget (default: 40000 for the default task, else train.env_steps).
     #[arg(long)]
     pub env_steps: Option<u64>,
@@ -102,6 +105,9 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     learner_cmd.args(["--wait-final-eval", if a.no_eval { "0" } else { "900" }]);
     if let Some(n) = env_steps {
         learner_cmd.args(["--env-steps", &n.to_string()]);
+    }
+    if let Some(s) = a.seed {
+        learner_cmd.args(["--seed", &s.to_string()]);
     }
     if let Some(c) = &a.config {
         learner_cmd.arg("--config").arg(c);

@@ -16,6 +16,9 @@ mod learner;
 mod local;
 mod plot;
 mod policy;
+mod report;
+#[cfg(feature = "python")]
+mod sweep;
 mod tasks;
 #[cfg(feature = "python")]
 mod train;
@@ -46,6 +49,11 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Plot eval return, latent rank and active codebook of run directories.
     Plot(plot::PlotArgs),
+    /// Print a Markdown table of eval return at chosen env steps, per task and variant.
+    Report(report::ReportArgs),
+    /// Run tasks x seeds x a grid of settings as `iqrl train` runs in one sweep directory.
+    #[cfg(feature = "python")]
+    Sweep(sweep::SweepArgs),
     /// Export the encoder and policy of a run as one safetensors file.
     Export(export::ExportArgs),
     /// Speed measurements.
@@ -81,6 +89,9 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
         #[cfg(feature = "python")]
         Command::Eval(a) => eval::run(a),
         Command::Plot(a) => plot::run(a),
+        Command::Report(a) => report::run(a),
+        #[cfg(feature = "python")]
+        Command::Sweep(a) => sweep::run(a),
         Command::Export(a) => export::run(a),
         Command::Bench(c) => bench::run(c),
     }

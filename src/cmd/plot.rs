@@ -15,7 +15,8 @@ use crate::plot::{data, draw, font};
 /// Flags of this command.
 #[derive(Debug, Args)]
 pub struct PlotArgs {
-    /// Run directories (written by `iqrl train` or `iqrl local`).
+    /// Run directories (written by `iqrl train` or `iqrl local`), or folders holding
+    /// them (a sweep directory).
     #[arg(required = true, value_name = "RUN_DIR")]
     runs: Vec<PathBuf>,
     /// Output file; `.png` or `.svg`.
@@ -36,8 +37,7 @@ pub struct PlotArgs {
 
 /// Runs the command.
 pub fn run(a: PlotArgs) -> anyhow::Result<()> {
-    let runs = a
-        .runs
+    let runs = data::find_runs(&a.runs)?
         .iter()
         .map(|d| data::Run::load(d).with_context(|| format!("loading run {}", d.display())))
         .collect::<anyhow::Result<Vec<_>>>()?;

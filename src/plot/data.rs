@@ -89,6 +89,44 @@ pub struct Run {
     pub codebook: Vec<(f64, f64)>,
 }
 
+/// The run directories named by `paths`: each path that is a run directory (holds a
+/// `config.toml`) as it is, and each other directory searched to any depth for run
+/// directories (a sweep directory). A path that holds no run is an error naming it.
+pub fn find_runs(paths: &[std::path::PathBuf]) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    fn walk(dir: &Path, out: &mut Vec<std::path::PathBuf>) -> anyhow::Result<()> {
+        if dir.join("config.toml").is_file() {
+            out.push(dir.to_path_buf());
+            return Ok(());
+        }
+        let mut subs: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("cannot read directory {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .collect();
+        subs.sort();
+        for s in subs {
+            walk(&s, out)?;
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    for p in paths {
+        if !p.is_dir() {
+            bail!("{} is not a directory; pass run directories or a sweep directory", p.display());
+        }
+        let before = out.len();
+        walk(p, &mut out)?;
+        if out.len() == before {
+            bail!(
+                "{} holds no run directory (none of its folders has a config.toml written by \
+                 `iqrl train`, `iqrl local` or `iqrl sweep`)",
+                p.display()
+            );
+        }
+    }
+    Ok(out)
+}
+
 /// Keys that do not make two runs different variants.
 fn ignored(key: &str) -> bool {
     key == "train.seed"
@@ -235,22 +273,27 @@ pub fn band(curves: &[&[(f64, f64)]]) -> Band {
     let mut xs: Vec<f64> = curves.iter().flat_map(|c| c.iter().map(|p| p.0)).collect();
     xs.sort_by(f64::total_cmp);
     xs.dedup();
-    let points = xs
-        .into_iter()
-        .map(|x| {
-            let ys: Vec<f64> = curves.iter().filter_map(|c| interp(c, x)).collect();
-            let n = ys.len();
-            let mean = ys.iter().sum::<f64>() / n as f64;
-            let half = if n >= 2 {
-                let var = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-                t_975(n - 1) * (var / n as f64).sqrt()
-            } else {
-                0.0
-            };
-            (x, mean, half, n)
-        })
-        .collect();
+    let points =
+        xs.into_iter().filter_map(|x| band_at(curves, x).map(|(m, h, n)| (x, m, h, n))).collect();
     Band { points }
+}
+
+/// Mean, 95% interval half-width (0 with one curve) and count of the curves that
+/// cover x; `None` when none does.
+pub fn band_at(curves: &[&[(f64, f64)]], x: f64) -> Option<(f64, f64, usize)> {
+    let ys: Vec<f64> = curves.iter().filter_map(|c| interp(c, x)).collect();
+    let n = ys.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = ys.iter().sum::<f64>() / n as f64;
+    let half = if n >= 2 {
+        let var = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+        t_975(n - 1) * (var / n as f64).sqrt()
+    } else {
+        0.0
+    };
+    Some((mean, half, n))
 }
 
 fn interp(c: &[(f64, f64)], x: f64) -> Option<f64> {

@@ -1,0 +1,163 @@
+//! `iqrl sweep` on this machine, through the real binary: 2 tasks x 2 settings x 2
+//! seeds of tiny real dm_control runs, 2 at a time. Then the same command again
+//! (nothing reruns), a larger budget with the sweep killed part way (its runs resume
+//! from their checkpoints, no row twice), `iqrl report` and `iqrl plot` of the sweep
+//! directory, and the refusals (a changed spec, a bad key before anything starts).
+
+use std::os::unix::process::CommandExt;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const SETS: &[&str] = &[
+    "encoder.latent_dim=16",
+    "encoder.mlp_dims=[32]",
+    "encoder.dynamics_mlp_dims=[32]",
+    "td3.mlp_dims=[32,32]",
+    "td3.batch_size=32",
+    "train.random_episodes=1",
+    "train.eval_every_episodes=1",
+    "train.eval_episodes=1",
+    "train.checkpoint_every_episodes=1",
+    "explore.decay_episodes=2",
+    "system.log_every_updates=25",
+    "system.device=cpu",
+];
+
+fn sweep(dir: &Path, env_steps: u64) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["sweep", "--dir"]).arg(dir);
+    cmd.args(["--task", "cartpole-balance,cartpole-swingup", "--seeds", "1,2"]);
+    cmd.args(["--grid", "td3.n_step=1,3", "--parallel", "2", "--progress-every", "5"]);
+    cmd.args(["--env-steps", &env_steps.to_string()]);
+    for s in SETS {
+        cmd.args(["--set", s]);
+    }
+    cmd
+}
+
+fn output(mut cmd: Command) -> (bool, String) {
+    let out = cmd.output().expect("iqrl runs");
+    let text =
+        format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), text)
+}
+
+/// Every run directory of the sweep.
+fn run_dirs(root: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for task in std::fs::read_dir(root.join("runs")).unwrap() {
+        for variant in std::fs::read_dir(task.unwrap().path()).unwrap() {
+            for seed in std::fs::read_dir(variant.unwrap().path()).unwrap() {
+                out.push(seed.unwrap().path());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// `env_step` of each whole row of a CSV file.
+fn row_steps(csv: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(csv).unwrap_or_default();
+    text.split_inclusive('\n')
+        .skip(1)
+        .filter(|l| l.ends_with('\n'))
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .collect()
+}
+
+#[test]
+fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("sweep");
+
+    let (ok, text) = output(sweep(&root, 2000));
+    assert!(ok, "the sweep failed:\n{text}");
+    assert!(text.contains("8/8 runs complete"), "{text}");
+    let runs = run_dirs(&root);
+    assert_eq!(runs.len(), 8, "{runs:?}");
+    for r in &runs {
+        assert_eq!(row_steps(&r.join("eval.csv")).last(), Some(&2000), "{}", r.display());
+        let cfg = std::fs::read_to_string(r.join("config.toml")).unwrap();
+        let n_step = r.parent().unwrap().file_name().unwrap().to_str().unwrap();
+        assert!(cfg.contains(&format!("n_step = {}", &n_step["td3.n_step=".len()..])), "{cfg}");
+    }
+    let before: Vec<Vec<u8>> =
+        runs.iter().map(|r| std::fs::read(r.join("eval.csv")).unwrap()).collect();
+
+    // The same command again: everything is complete, nothing runs.
+    let (ok, text) = output(sweep(&root, 2000));
+    assert!(ok && text.contains("8 complete, 0 to run"), "{text}");
+    let after: Vec<Vec<u8>> =
+        runs.iter().map(|r| std::fs::read(r.join("eval.csv")).unwrap()).collect();
+    assert_eq!(before, after, "a complete sweep was run again");
+
+    // A larger budget, killed (sweep and runs: one process group) once a run has gone
+    // past the old budget with a checkpoint there.
+    let mut child = sweep(&root, 4000)
+        .process_group(0)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(900);
+    loop {
+        let moved = runs.iter().any(|r| row_steps(&r.join("eval.csv")).last() > Some(&3000));
+        if moved {
+            break;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "the sweep ended before it was killed");
+        assert!(Instant::now() < deadline, "no run moved past 3000 env steps in 15 minutes");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    unsafe { libc::killpg(child.id() as i32, libc::SIGKILL) };
+    child.wait().unwrap();
+    let unfinished =
+        runs.iter().filter(|r| row_steps(&r.join("eval.csv")).last() < Some(&4000)).count();
+    assert!(unfinished > 0, "every run finished before the kill");
+
+    let (ok, text) = output(sweep(&root, 4000));
+    assert!(ok, "the continued sweep failed:\n{text}");
+    assert!(text.contains("resumes from its latest checkpoint"), "{text}");
+    for r in &runs {
+        let steps = row_steps(&r.join("eval.csv"));
+        assert_eq!(steps.last(), Some(&4000), "{}: {steps:?}", r.display());
+        assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: rows twice: {steps:?}", r.display());
+    }
+
+    // The table and the figure of the sweep directory.
+    let mut report = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    report.arg("report").arg(&root).args(["--at", "2000,4000"]);
+    let (ok, table) = output(report);
+    assert!(ok, "{table}");
+    for task in ["cartpole-balance", "cartpole-swingup"] {
+        for n in [1, 3] {
+            let row = table
+                .lines()
+                .find(|l| l.starts_with(&format!("| {task} | td3.n_step={n} | 2 |")))
+                .unwrap_or_else(|| panic!("no row of {task} n_step={n}:\n{table}"));
+            assert_eq!(row.matches("(2)").count(), 2, "{row}");
+        }
+    }
+    let fig = tmp.path().join("sweep.png");
+    let mut plot = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    plot.arg("plot").arg(&root).arg("--out").arg(&fig);
+    let (ok, text) = output(plot);
+    assert!(ok && std::fs::metadata(&fig).unwrap().len() > 1000, "{text}");
+
+    // Refusals: another spec in the same directory; a bad key before anything starts.
+    let mut other = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    other.args(["sweep", "--dir"]).arg(&root);
+    other.args(["--task", "cartpole-balance", "--seeds", "1", "--env-steps", "4000"]);
+    let (ok, text) = output(other);
+    assert!(!ok && text.contains("holds a different sweep"), "{text}");
+    let fresh = tmp.path().join("bad");
+    let mut bad = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    bad.args(["sweep", "--dir"]).arg(&fresh);
+    bad.args(["--task", "cartpole-balance", "--seeds", "1", "--env-steps", "1000"]);
+    bad.args(["--grid", "td3.n_stepz=1,3"]);
+    let (ok, text) = output(bad);
+    assert!(!ok && text.contains("n_stepz"), "{text}");
+    assert!(!fresh.join("runs").exists() && !fresh.join("sweep.toml").exists());
+}
