@@ -4,6 +4,7 @@
 mod cmd;
 mod logfile;
 mod plot;
+mod wandb;
 
 use clap::Parser;
 

@@ -71,6 +71,10 @@ pub struct LearnerArgs {
     /// once).
     #[arg(long)]
     pub wait_final_eval: Option<u64>,
+    /// Log the run to Weights & Biases (offline unless logged in; README, "Weights &
+    /// Biases"); a learner resumed with --resume continues the same W&B run.
+    #[arg(long)]
+    pub wandb: bool,
 }
 
 impl LearnerArgs {
@@ -94,6 +98,9 @@ pub fn integer_override(key: &str, v: u64) -> Override {
 
 /// Runs the command.
 pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
+    if a.wandb {
+        crate::wandb::check()?;
+    }
     anyhow::ensure!(
         a.token_file.is_none()
             || a.tls_cert.is_some()
@@ -121,6 +128,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     };
     let spec = TaskSpec::of(&cfg.train.task, cfg.train.action_repeat)?;
     let (backend, state) = AgentBackend::open(&cfg, &spec, &run, resumed)?;
+    let wandb = a.wandb.then(|| crate::wandb::Sidecar::start(&run)).transpose()?;
     let security = Security {
         token: read_token(a.token_file.as_deref())?,
         tls: match (&a.tls_cert, &a.tls_key) {
@@ -145,7 +153,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     );
     let settings = Settings::from_config(&cfg, spec, Some(run), security);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    rt.block_on(async {
+    let served = rt.block_on(async {
         let listener = tokio::net::TcpListener::bind(a.listen)
             .await
             .with_context(|| format!("binding {}", a.listen))?;
@@ -157,9 +165,9 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
         tracing::info!(addr = %bound, "listening");
         service::run(listener, settings, backend, state, signalled()).await?;
         anyhow::Ok(())
-    })?;
+    });
     rt.shutdown_timeout(std::time::Duration::from_secs(2));
-    Ok(())
+    crate::wandb::finish(wandb, served)
 }
 
 /// The run's stored config with the flags given on `--resume` applied; each flag that

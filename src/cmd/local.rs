@@ -67,6 +67,9 @@ pub struct LocalArgs {
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 10)]
     pub progress_every: u64,
+    /// Log the run to Weights & Biases (the learner's `--wandb`).
+    #[arg(long)]
+    pub wandb: bool,
 }
 
 struct Proc {
@@ -76,6 +79,9 @@ struct Proc {
 
 /// Runs the command.
 pub fn run(a: LocalArgs) -> anyhow::Result<()> {
+    if a.wandb {
+        crate::wandb::check()?;
+    }
     let quick = a.task.is_none();
     let task = a.task.clone().unwrap_or_else(|| DEFAULT_TASK.to_string());
     let mut sets: Vec<String> = Vec::new();
@@ -108,6 +114,9 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     }
     for s in &sets {
         learner_cmd.args(["--set", s]);
+    }
+    if a.wandb {
+        learner_cmd.arg("--wandb");
     }
     println!("run directory: {}", run_dir.display());
     let mut procs = vec![spawn("learner", learner_cmd, &logs)?];

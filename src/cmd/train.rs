@@ -42,10 +42,17 @@ pub struct TrainArgs {
     /// (`--set` may change only the budget, checkpointing and logging keys).
     #[arg(long, value_name = "RUN_DIR")]
     resume: Option<std::path::PathBuf>,
+    /// Log the run to Weights & Biases (offline unless logged in; README, "Weights &
+    /// Biases"); a resumed run continues the same W&B run.
+    #[arg(long)]
+    wandb: bool,
 }
 
 /// Runs the command.
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
+    if a.wandb {
+        crate::wandb::check()?;
+    }
     let mut extra = Vec::new();
     if let Some(s) = a.seed {
         extra.push(Override { key: "train.seed".into(), value: toml::Value::Integer(s as i64) });
@@ -98,7 +105,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         }
         None => SyncTrainer::new(cfg, run, env, eval_env)?,
     };
-    let evals = trainer.run()?;
+    let wandb = a.wandb.then(|| crate::wandb::Sidecar::start(trainer.run_dir())).transpose()?;
+    let evals = crate::wandb::finish(wandb, trainer.run().map_err(anyhow::Error::from))?;
     if let Some(last) = evals.last() {
         println!(
             "final eval: env_step {} return {:.1} +- {:.1}",
