@@ -1,7 +1,7 @@
 //! Deployment tests: run the harness scripts of `deploy/test/` so that `cargo test`
 //! (and so scripts/test and CI) covers `deploy/`:
 //! a real single-machine Slurm cluster running the heterogeneous batch script with the
-//! real `iqrl learner` and `iqrl actor`, a cancel-and-resume and a requeue of such a
+//! real `iqrl learner` and `iqrl actor`, an `iqrl sweep` job array, a cancel-and-resume and a requeue of such a
 //! run, the restart logic shared with Kubernetes against a real learner, the Kubernetes
 //! manifests against the Kubernetes schemas, and static checks of the shell scripts and
 //! Dockerfiles. Each script prints what it did; a failure shows its output.
@@ -75,6 +75,13 @@ fn slurm_hetjob_runs_learner_and_actors_to_eval_results() {
     let _one = SLURM.lock().unwrap_or_else(|e| e.into_inner());
     let work = workdir("slurm-run");
     run_script("slurm-e2e", &["run", env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);
+}
+
+#[test]
+fn slurm_sweep_array_runs_every_run_to_its_budget() {
+    let _one = SLURM.lock().unwrap_or_else(|e| e.into_inner());
+    let work = workdir("slurm-sweep");
+    run_script("slurm-e2e", &["sweep", env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);
 }
 
 #[test]

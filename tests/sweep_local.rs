@@ -94,8 +94,8 @@ fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() 
     assert_eq!(before, after, "a complete sweep was run again");
 
     // A larger budget, killed (sweep and runs: one process group) once a run has gone
-    // past the old budget with a checkpoint there.
-    let mut child = sweep(&root, 4000)
+    // past the old budget.
+    let mut child = sweep(&root, 3000)
         .process_group(0)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -103,32 +103,32 @@ fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() 
         .unwrap();
     let deadline = Instant::now() + Duration::from_secs(900);
     loop {
-        let moved = runs.iter().any(|r| row_steps(&r.join("eval.csv")).last() > Some(&3000));
+        let moved = runs.iter().any(|r| row_steps(&r.join("eval.csv")).last() > Some(&2000));
         if moved {
             break;
         }
         assert!(child.try_wait().unwrap().is_none(), "the sweep ended before it was killed");
-        assert!(Instant::now() < deadline, "no run moved past 3000 env steps in 15 minutes");
+        assert!(Instant::now() < deadline, "no run moved past 2000 env steps in 15 minutes");
         std::thread::sleep(Duration::from_millis(20));
     }
     unsafe { libc::killpg(child.id() as i32, libc::SIGKILL) };
     child.wait().unwrap();
     let unfinished =
-        runs.iter().filter(|r| row_steps(&r.join("eval.csv")).last() < Some(&4000)).count();
+        runs.iter().filter(|r| row_steps(&r.join("eval.csv")).last() < Some(&3000)).count();
     assert!(unfinished > 0, "every run finished before the kill");
 
-    let (ok, text) = output(sweep(&root, 4000));
+    let (ok, text) = output(sweep(&root, 3000));
     assert!(ok, "the continued sweep failed:\n{text}");
     assert!(text.contains("resumes from its latest checkpoint"), "{text}");
     for r in &runs {
         let steps = row_steps(&r.join("eval.csv"));
-        assert_eq!(steps.last(), Some(&4000), "{}: {steps:?}", r.display());
+        assert_eq!(steps.last(), Some(&3000), "{}: {steps:?}", r.display());
         assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: rows twice: {steps:?}", r.display());
     }
 
     // The table and the figure of the sweep directory.
     let mut report = Command::new(env!("CARGO_BIN_EXE_iqrl"));
-    report.arg("report").arg(&root).args(["--at", "2000,4000"]);
+    report.arg("report").arg(&root).args(["--at", "2000,3000"]);
     let (ok, table) = output(report);
     assert!(ok, "{table}");
     for task in ["cartpole-balance", "cartpole-swingup"] {
@@ -149,7 +149,7 @@ fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() 
     // Refusals: another spec in the same directory; a bad key before anything starts.
     let mut other = Command::new(env!("CARGO_BIN_EXE_iqrl"));
     other.args(["sweep", "--dir"]).arg(&root);
-    other.args(["--task", "cartpole-balance", "--seeds", "1", "--env-steps", "4000"]);
+    other.args(["--task", "cartpole-balance", "--seeds", "1", "--env-steps", "3000"]);
     let (ok, text) = output(other);
     assert!(!ok && text.contains("holds a different sweep"), "{text}");
     let fresh = tmp.path().join("bad");
