@@ -123,7 +123,17 @@ fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() 
     for r in &runs {
         let steps = row_steps(&r.join("eval.csv"));
         assert_eq!(steps.last(), Some(&3000), "{}: {steps:?}", r.display());
-        assert!(steps.windows(2).all(|w| w[0] < w[1]), "{}: rows twice: {steps:?}", r.display());
+        // `iqrl train` writes two rows at the end of a run (before and after the last
+        // episode's updates, the same env_step, other `updates`); a resume that wrote a
+        // row again would repeat a whole row, or step back.
+        assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{}: steps back: {steps:?}", r.display());
+        assert!(steps.windows(3).all(|w| w[0] < w[2]), "{}: a step thrice: {steps:?}", r.display());
+        let text = std::fs::read_to_string(r.join("eval.csv")).unwrap();
+        let mut lines: Vec<&str> = text.lines().collect();
+        let n = lines.len();
+        lines.sort_unstable();
+        lines.dedup();
+        assert_eq!(lines.len(), n, "{}: a row twice:\n{text}", r.display());
     }
 
     // The table and the figure of the sweep directory.
