@@ -1,9 +1,14 @@
-//! dm_control environments through embedded CPython: live task specs, seeding, and
-//! the batch of K environments one actor steps in lockstep ([`VecEnv`], an
-//! [`iqrl_common::env::BatchEnv`]).
+//! dm_control, Gymnasium and custom environments through embedded CPython: live task
+//! specs, seeding, and the batch of K environments one actor steps in lockstep
+//! ([`VecEnv`], an [`iqrl_common::env::BatchEnv`]).
 //!
-//! - Tasks are named `domain-task` and resolved by [`iqrl_common::tasks::find`]
-//!   (aliases such as `cup-catch` = `ball_in_cup-catch`).
+//! - Tasks are named `domain-task` (dm_control), `gym:<Id>` (Gymnasium's MuJoCo tasks)
+//!   or `py:MODULE:FUNCTION` / `py:PATH.py:FUNCTION` (a factory of the user's), resolved
+//!   by [`iqrl_common::tasks::find`] (aliases such as `cup-catch` =
+//!   `ball_in_cup-catch`). The Gymnasium and custom environments go through
+//!   `env/env_helper.py`, whose module doc says what a factory may return, how its
+//!   observations are flattened and what is refused (discrete or unbounded actions,
+//!   image observations).
 //! - **Observations** are flattened to one `f32` vector: the keys in the order of the
 //!   task's observation `OrderedDict` (the order its `get_observation` inserts them, as
 //!   the authors' flatten does), each value raveled in C order and rounded from `f64`
@@ -14,9 +19,12 @@
 //! - **Episodes**: each agent step repeats its action `action_repeat` times (fewer if
 //!   the episode ends first) and sums the rewards. dm_control's 1000 env steps are 500
 //!   agent steps at repeat 2; env steps = agent steps x action repeat. A time-limit end
-//!   is `truncated`; an end with discount 0 (a true terminal state) is `terminated`.
+//!   is `truncated`; an end with discount 0 (a true terminal state) is `terminated`;
+//!   Gymnasium's two flags are passed on as it sets them. An env whose episode ended is
+//!   parked until it is reset ([`iqrl_common::env::BatchEnv`]).
 //! - **Seeds**: env `i` of actor `a` gets [`iqrl_common::env::env_seed`]`(run seed, a,
-//!   i)`, passed to `suite.load(..., task_kwargs={'random': seed})`.
+//!   i)`, passed to `suite.load(..., task_kwargs={'random': seed})`, or to a Gymnasium
+//!   environment's first `reset(seed=seed)` (and to a factory's `seed` parameter).
 //! - **Python** is held only while stepping: one call per batch step does the K x
 //!   repeat `env.step`s and the flattening and hands back one contiguous `float32`
 //!   buffer (see `env/dmc_helper.py`); the policy runs outside it.
@@ -54,31 +62,73 @@ pub struct Frame {
     pub rgb: Vec<u8>,
 }
 
-/// The spec of `task` at `action_repeat`, read from live dm_control.
+/// The spec of `task` at `action_repeat`, read from a live environment.
 pub fn probe(task: &str, action_repeat: u32) -> Result<TaskSpec> {
     Ok(describe(&[task], action_repeat)?.remove(0))
 }
 
-/// Specs of several tasks read from live dm_control, loaded in one interpreter call.
+/// Specs of several tasks read from live environments (one of each).
 #[cfg(feature = "python")]
 pub fn describe(tasks: &[&str], action_repeat: u32) -> Result<Vec<TaskSpec>> {
+    use iqrl_common::tasks::Source;
     check_repeat(action_repeat)?;
     let resolved: Vec<iqrl_common::tasks::Task> =
         tasks.iter().map(|t| iqrl_common::tasks::find(t)).collect::<Result<_, _>>()?;
-    python::with_helper(|py, helper| {
-        let mut out = Vec::with_capacity(resolved.len());
-        for t in &resolved {
+    let mut out = Vec::with_capacity(resolved.len());
+    for t in &resolved {
+        let spec_of = |py: Python<'_>, helper: &Bound<'_, pyo3::types::PyModule>| {
+            // dm_control: (domain, task); the others: (kind, id or factory).
+            let first = if t.source == Source::DmControl { t.domain.as_str() } else { helper_kind(t) };
             let d = helper
                 .getattr("spec")
-                .and_then(|f| f.call1((t.domain.as_str(), t.task.as_str())))
+                .and_then(|f| f.call1((first, t.task.as_str())))
                 .map_err(|e| python::py_err(py, &t.name, e))?;
-            out.push(task_spec(py, &t.name, &d, action_repeat)?);
-        }
-        Ok(out)
-    })
+            task_spec(py, &t.name, &d, action_repeat)
+        };
+        out.push(match t.source {
+            Source::DmControl => python::with_helper(spec_of)?,
+            Source::Gym | Source::Python => python::with_env_helper(spec_of)?,
+        });
+    }
+    Ok(out)
 }
 
-/// Without the `python` feature there is no dm_control.
+/// The environment kind `env_helper.py` takes (`gym` or `py`).
+#[cfg(feature = "python")]
+fn helper_kind(t: &iqrl_common::tasks::Task) -> &'static str {
+    match t.source {
+        iqrl_common::tasks::Source::Gym => "gym",
+        _ => "py",
+    }
+}
+
+/// Checks that `live` (an actor's environment) has the shape of `want` (what the
+/// learner trains, from its tables or `[custom_env]`): sizes, bounds, time limit.
+pub fn check_same_shape(live: &TaskSpec, want: &TaskSpec) -> Result<()> {
+    let same = live.obs_dim == want.obs_dim
+        && live.action_low == want.action_low
+        && live.action_high == want.action_high
+        && live.episode_env_steps == want.episode_env_steps;
+    if same {
+        return Ok(());
+    }
+    Err(crate::error::ActorError::EnvUsage(format!(
+        "{}: this environment has obs {} action bounds {:?}..{:?} and time limit {:?}, but the \
+         run trains obs {} action bounds {:?}..{:?} and time limit {:?} (for a py: task: the \
+         run config's [custom_env]); run the same environment everywhere",
+        live.task,
+        live.obs_dim,
+        live.action_low,
+        live.action_high,
+        live.episode_env_steps,
+        want.obs_dim,
+        want.action_low,
+        want.action_high,
+        want.episode_env_steps
+    )))
+}
+
+/// Without the `python` feature there is no Python environment.
 #[cfg(not(feature = "python"))]
 pub fn describe(_tasks: &[&str], _action_repeat: u32) -> Result<Vec<TaskSpec>> {
     Err(crate::error::ActorError::NoPython)
@@ -94,7 +144,7 @@ fn check_repeat(action_repeat: u32) -> Result<()> {
     Ok(())
 }
 
-/// Reads the dict of `dmc_helper.spec` into a [`TaskSpec`].
+/// Reads the dict of `dmc_helper.spec` (or `env_helper.spec`) into a [`TaskSpec`].
 #[cfg(feature = "python")]
 fn task_spec(
     py: Python<'_>,

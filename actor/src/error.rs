@@ -9,11 +9,12 @@ pub enum ActorError {
     /// A tensor operation failed inside libtorch.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
-    /// The embedded Python or dm_control cannot be started; the message names the fix.
+    /// The embedded Python, dm_control or a helper cannot be started; the message names
+    /// the fix.
     #[error("python environment: {0}")]
     PythonSetup(String),
     /// A Python exception while working on a task (message and traceback tail).
-    #[error("dm_control task `{task}`: {message}")]
+    #[error("task `{task}`: {message}")]
     Python {
         /// The task being loaded, stepped or rendered.
         task: String,
@@ -26,8 +27,11 @@ pub enum ActorError {
     /// The environment API was used wrongly (step before reset, bad size, ...).
     #[error("environment: {0}")]
     EnvUsage(String),
-    /// dm_control was asked for in a build without the `python` feature.
-    #[error("this binary was built without the `python` feature, so it has no dm_control")]
+    /// An environment was asked for in a build without the `python` feature.
+    #[error(
+        "this binary was built without the `python` feature, so it has no dm_control, \
+         Gymnasium or custom environments"
+    )]
     NoPython,
     /// An environment or policy error met in the shared evaluation loop.
     #[error(transparent)]

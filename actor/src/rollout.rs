@@ -7,7 +7,9 @@
 //! that with the newest weights plus Gaussian noise of the learner's schedule std; cut
 //! the steps into chunks of at most `chunk_steps` agent steps per env (an episode end
 //! always closes a chunk) and hand them to the link, which blocks when the learner
-//! holds this actor back.
+//! holds this actor back. An env whose episode ended starts its next one at once, alone
+//! (its segment in the next chunk opens with the reset observation), while the others
+//! go on: Gymnasium's episodes end when the robot falls, each at its own step.
 //!
 //! **Eval**: every `train.eval_every_episodes` training episodes (as the learner
 //! counts them) take the newest weights, run `train.eval_episodes` deterministic
@@ -125,10 +127,13 @@ fn uniform(spec: &TaskSpec, k: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
 }
 
 /// The environments the learner seeded for this actor, and an untrained policy for them.
+/// Refuses environments of another shape than the learner's (a custom environment that
+/// differs from the run's `[custom_env]`).
 #[cfg(feature = "python")]
 fn env_and_policy(cfg: &Config, reply: &RegisterReply) -> Result<(crate::env::VecEnv, Policy)> {
     let t = &cfg.train;
     let env = crate::env::VecEnv::with_seeds(&t.task, &reply.env_seeds, t.action_repeat)?;
+    crate::env::check_same_shape(env.spec(), &TaskSpec::of_config(cfg)?)?;
     let policy = Policy::new(cfg, env.spec());
     Ok((env, policy))
 }
@@ -195,8 +200,8 @@ pub fn train(
         }
         in_chunk += 1;
         env_steps += (k as u64) * spec.action_repeat as u64;
-        let ended = (0..k).any(|i| b.done(i));
-        if ended || in_chunk >= opts.chunk_steps {
+        let ended: Vec<usize> = (0..k).filter(|&i| b.done(i)).collect();
+        if !ended.is_empty() || in_chunk >= opts.chunk_steps {
             let segments = std::mem::replace(&mut segs, empty_segments(k));
             link.push(TransitionChunk {
                 segments,
@@ -206,16 +211,17 @@ pub fn train(
             in_chunk = 0;
             chunk_version = 0;
         }
-        if ended {
-            // All K episodes run the same 1000 env steps, so they end together; an env
-            // that had not ended is cut here (the learner keeps its steps, see service).
-            sum.episodes += k as u64;
-            obs = env.reset()?;
-            for (i, s) in segs.iter_mut().enumerate() {
-                s.reset_obs = obs[i * od..(i + 1) * od].to_vec();
+        obs = b.obs;
+        if !ended.is_empty() {
+            // Only the ended envs start again; the others' episodes go on (dm_control's
+            // all end on the same step, so there it is all K).
+            sum.episodes += ended.len() as u64;
+            let first = env.reset_some(&ended)?;
+            for (j, &i) in ended.iter().enumerate() {
+                let row = &first[j * od..(j + 1) * od];
+                obs[i * od..(i + 1) * od].copy_from_slice(row);
+                segs[i].reset_obs = row.to_vec();
             }
-        } else {
-            obs = b.obs;
         }
     }
     link.flush(Duration::from_secs(5))?;
@@ -260,7 +266,7 @@ pub fn eval(
             let round = iqrl_common::env::run_episodes(
                 &mut env,
                 |obs| Ok(policy.act(obs, k, 0.0)?),
-                |_| Ok(()),
+                |_, _| Ok(()),
             )
             .map_err(ActorError::Env)?;
             returns.extend(round.into_iter().take(want - returns.len()));

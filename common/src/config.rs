@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{CommonError, Result};
 
 /// Every setting of a run. Sections: `train`, `td3`, `encoder`, `explore`, `system`,
-/// `distributed`.
+/// `distributed`, `custom_env`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -25,13 +25,35 @@ pub struct Config {
     pub system: SystemConfig,
     /// The learner service and its actors (`iqrl learner`, `iqrl actor`, `iqrl local`).
     pub distributed: DistributedConfig,
+    /// The sizes of a custom (`py:`) environment, which only Python can read.
+    pub custom_env: CustomEnvConfig,
+}
+
+/// `[custom_env]`: the shape of a `py:` task, so that a learner knows it without loading
+/// the environment (the learner-only binary has no Python). `iqrl train`, `iqrl local`
+/// and a learner built with Python fill it by loading the environment once when it is
+/// empty; `iqrl tasks --probe py:...` prints it. The run's `config.toml` keeps it, every
+/// actor gets it at registration and refuses to run an environment of another shape.
+/// Unused (and empty) for the other tasks.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CustomEnvConfig {
+    /// Length of the flattened observation (0: not read yet).
+    pub obs_dim: usize,
+    /// Lower action bounds, one per action dimension.
+    pub action_low: Vec<f64>,
+    /// Upper action bounds, one per action dimension.
+    pub action_high: Vec<f64>,
+    /// The environment's time limit in env steps (0: it states none).
+    pub episode_env_steps: u64,
 }
 
 /// `[train]`: the run itself (paper Table 2, "Training").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
-    /// dm_control task as `domain-task` (`iqrl tasks` lists them).
+    /// dm_control task as `domain-task`, Gymnasium task as `gym:<Id>` (`iqrl tasks` lists
+    /// them), or a custom environment's factory as `py:MODULE:FUNCTION`.
     pub task: String,
     /// Run seed; every environment and network seed derives from it.
     pub seed: u64,
@@ -587,8 +609,8 @@ impl Config {
             );
         }
         // gamma = 1 is allowed: it is the bootstrap factor the authors' code uses for
-        // one-step targets (README "Discount"); episodes here end by time limits, so an
-        // undiscounted critic's values grow with training rather than converge.
+        // one-step targets (README "Discount"); dm_control's episodes end by time limits,
+        // so an undiscounted critic's values grow with training rather than converge.
         if !(0.0..=1.0).contains(&q.gamma) {
             return bad("td3.gamma", format!("must be in [0, 1], got {}", q.gamma));
         }
@@ -707,7 +729,53 @@ impl Config {
         {
             return bad("system.device", format!("must be auto, cpu, cuda or cuda:N, got {d:?}"));
         }
-        crate::tasks::find(&t.task)?;
+        let task = crate::tasks::find(&t.task)?;
+        self.validate_custom_env(task.source == crate::tasks::Source::Python)
+    }
+
+    /// `[custom_env]`: empty unless the task is custom; when filled, one pair of finite
+    /// bounds per action dimension, low below high.
+    fn validate_custom_env(&self, custom: bool) -> Result<()> {
+        let c = &self.custom_env;
+        let bad = |key: &str, why: String| {
+            Err(CommonError::Config(format!("`custom_env.{key}`: {why}")))
+        };
+        if c == &CustomEnvConfig::default() {
+            return Ok(());
+        }
+        if !custom {
+            return bad(
+                "obs_dim",
+                format!(
+                    "the [custom_env] section describes a py: task, but the run trains `{}` \
+                     (its sizes come from the task tables); remove the section",
+                    self.train.task
+                ),
+            );
+        }
+        if c.obs_dim == 0 {
+            return bad("obs_dim", "must be at least 1 once the section is filled".into());
+        }
+        if c.action_low.is_empty() || c.action_low.len() != c.action_high.len() {
+            return bad(
+                "action_high",
+                format!(
+                    "needs one bound per action dimension, as action_low: got {} low and {} \
+                     high",
+                    c.action_low.len(),
+                    c.action_high.len()
+                ),
+            );
+        }
+        let pairs = c.action_low.iter().zip(&c.action_high).enumerate();
+        if let Some((j, (lo, hi))) =
+            pairs.clone().find(|(_, (l, h))| !(l.is_finite() && h.is_finite() && l < h))
+        {
+            return bad(
+                "action_low",
+                format!("dimension {j}: bounds [{lo}, {hi}] must be finite with low < high"),
+            );
+        }
         Ok(())
     }
 }
@@ -877,6 +945,27 @@ mod tests {
             let key = bad.split('=').next().unwrap();
             assert!(e.contains(key), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn custom_env_section_is_checked_and_kept() {
+        let sets = [
+            set("custom_env.obs_dim=3"),
+            set("custom_env.action_low=[-1.0, -2]"),
+            set("custom_env.action_high=[1.0, 2.0]"),
+        ];
+        let c = Config::resolve(Some("py:my_envs:make"), None, &sets).unwrap();
+        assert_eq!((c.custom_env.obs_dim, c.custom_env.action_low[1]), (3, -2.0));
+        assert_eq!(Config::from_toml_str(&c.to_toml_string()).unwrap(), c);
+        let e = Config::resolve(Some("walker-walk"), None, &sets).unwrap_err().to_string();
+        assert!(e.contains("custom_env") && e.contains("walker-walk"), "{e}");
+        let mut bad = sets.to_vec();
+        bad.push(set("custom_env.action_high=[1.0, -3.0]"));
+        let e = Config::resolve(Some("py:m:f"), None, &bad).unwrap_err().to_string();
+        assert!(e.contains("custom_env.action_low") && e.contains("dimension 1"), "{e}");
+        bad.push(set("custom_env.action_high=[1.0]"));
+        let e = Config::resolve(Some("py:m:f"), None, &bad).unwrap_err().to_string();
+        assert!(e.contains("custom_env.action_high"), "{e}");
     }
 
     #[test]

@@ -1,8 +1,15 @@
 //! The environment side that the learner and the actors share: the [`BatchEnv`] trait
 //! (K environments of one task stepped in lockstep; the actor crate implements it over
-//! dm_control), the seeds of a run's environments ([`env_seed`]), and the one
-//! evaluation routine that the synchronous trainer, `iqrl eval` and the eval actor run
-//! ([`run_episodes`], [`mean_std`]).
+//! dm_control, Gymnasium and custom Python environments), the seeds of a run's
+//! environments ([`env_seed`]), and the one evaluation routine that the synchronous
+//! trainer, `iqrl eval` and the eval actor run ([`run_episodes`], [`mean_std`]).
+//!
+//! Episodes of the K environments need not end together: dm_control's all run to the
+//! same time limit, but a Gymnasium task ends when its robot falls. An environment whose
+//! episode has ended is *parked* until it is reset: a batch step leaves it alone (its row
+//! repeats the final observation, with reward 0 and neither flag set), so a caller can
+//! run every episode to its own end (evaluation, the synchronous trainer) or restart the
+//! ended ones at once ([`BatchEnv::reset_some`], the distributed actors).
 
 use crate::task_spec::TaskSpec;
 
@@ -15,11 +22,12 @@ pub type EnvError = Box<dyn std::error::Error + Send + Sync>;
 pub struct StepBatch {
     /// Next observations, `K * obs_dim`, row-major (env `i` is row `i`).
     pub obs: Vec<f32>,
-    /// Reward summed over the repeated env steps, one per env.
+    /// Reward summed over the repeated env steps, one per env (0 for a parked env).
     pub reward: Vec<f32>,
-    /// The episode reached a terminal state (discount 0).
+    /// The episode reached a terminal state (no bootstrap from the next observation).
     pub terminated: Vec<bool>,
-    /// The episode hit its time limit.
+    /// The episode hit its time limit (the next observation is bootstrapped from).
+    /// Gymnasium may set both flags on one step; terminated is what counts then.
     pub truncated: Vec<bool>,
 }
 
@@ -31,8 +39,8 @@ impl StepBatch {
 }
 
 /// K environments of one task stepped in lockstep: the caller acts for all K rows at
-/// once, steps them, and resets all K after an episode end (dm_control's fixed time
-/// limit makes all K end on the same step).
+/// once and steps them. An env whose episode ended is parked until [`BatchEnv::reset`]
+/// (all K) or [`BatchEnv::reset_some`] starts it again (module docs).
 pub trait BatchEnv {
     /// The task's spec.
     fn spec(&self) -> &TaskSpec;
@@ -40,8 +48,12 @@ pub trait BatchEnv {
     fn num_envs(&self) -> usize;
     /// Starts a new episode in every env; the first observations, `K * obs_dim`.
     fn reset(&mut self) -> Result<Vec<f32>, EnvError>;
-    /// Steps every env with its row of `actions` (`K * action_dim`, within the bounds),
-    /// each action repeated `spec().action_repeat` times.
+    /// Starts a new episode in the envs `which` (increasing indices) only; their first
+    /// observations, `which.len() * obs_dim`, in that order. The others go on.
+    fn reset_some(&mut self, which: &[usize]) -> Result<Vec<f32>, EnvError>;
+    /// Steps every env whose episode goes on with its row of `actions` (`K *
+    /// action_dim`, within the bounds; a parked env's row is ignored), each action
+    /// repeated `spec().action_repeat` times. An error when every episode has ended.
     fn step(&mut self, actions: &[f32]) -> Result<StepBatch, EnvError>;
     /// Between episodes: what the next resets depend on (the K environments' random
     /// generators), as text for a checkpoint; `None` when resets depend on nothing that
@@ -85,26 +97,31 @@ fn splitmix64(x: u64) -> u64 {
 
 /// One episode on each of `env`'s K environments in lockstep, acting with `policy`
 /// (K observations, row-major, to K actions); returns the undiscounted return of each.
-/// The episodes end together (dm_control's fixed time limit), so the first end closes
-/// all K. `after_step` runs after the reset and after every step (`iqrl eval` renders
-/// its video frames there).
+/// Each episode runs to its own end (an ended env is parked while the others go on);
+/// with dm_control's fixed time limit all K end on the same step. `after_step` runs
+/// after the reset and after every step with which envs' episodes have ended (`iqrl
+/// eval` renders its video frames of env 0 there until its episode ends).
 pub fn run_episodes<E: BatchEnv>(
     env: &mut E,
     mut policy: impl FnMut(&[f32]) -> Result<Vec<f32>, EnvError>,
-    mut after_step: impl FnMut(&E) -> Result<(), EnvError>,
+    mut after_step: impl FnMut(&E, &[bool]) -> Result<(), EnvError>,
 ) -> Result<Vec<f64>, EnvError> {
     let k = env.num_envs();
     let mut returns = vec![0f64; k];
+    let mut ended = vec![false; k];
     let mut obs = env.reset()?;
-    after_step(env)?;
+    after_step(env, &ended)?;
     loop {
         let actions = policy(&obs)?;
         let step = env.step(&actions)?;
-        for (r, x) in returns.iter_mut().zip(&step.reward) {
-            *r += f64::from(*x);
+        for i in 0..k {
+            if !ended[i] {
+                returns[i] += f64::from(step.reward[i]);
+                ended[i] = step.done(i);
+            }
         }
-        after_step(env)?;
-        if (0..k).any(|i| step.done(i)) {
+        after_step(env, &ended)?;
+        if ended.iter().all(|&e| e) {
             return Ok(returns);
         }
         obs = step.obs;
@@ -153,11 +170,13 @@ mod tests {
         assert_eq!(env_seeds(1, 2, 4)[3], env_seed(1, 2, 3));
     }
 
-    /// Two envs whose reward is the action; the episode ends after `len` steps.
+    /// Envs whose reward is the action; env `i`'s episode ends after `len[i]` steps,
+    /// terminated where `terminal[i]`, else truncated; ended envs are parked.
     struct Counter {
         spec: TaskSpec,
-        t: usize,
-        len: usize,
+        t: Vec<usize>,
+        len: Vec<usize>,
+        terminal: Vec<bool>,
     }
 
     impl BatchEnv for Counter {
@@ -165,33 +184,47 @@ mod tests {
             &self.spec
         }
         fn num_envs(&self) -> usize {
-            2
+            self.len.len()
         }
         fn reset(&mut self) -> Result<Vec<f32>, EnvError> {
-            self.t = 0;
-            Ok(vec![0.0; 2 * self.spec.obs_dim])
+            self.t.iter_mut().for_each(|t| *t = 0);
+            Ok(vec![0.0; self.len.len() * self.spec.obs_dim])
+        }
+        fn reset_some(&mut self, which: &[usize]) -> Result<Vec<f32>, EnvError> {
+            which.iter().for_each(|&i| self.t[i] = 0);
+            Ok(vec![0.0; which.len() * self.spec.obs_dim])
         }
         fn step(&mut self, actions: &[f32]) -> Result<StepBatch, EnvError> {
-            self.t += 1;
-            let end = self.t == self.len;
-            Ok(StepBatch {
-                obs: vec![self.t as f32; 2 * self.spec.obs_dim],
-                reward: actions.to_vec(),
-                terminated: vec![false; 2],
-                truncated: vec![end; 2],
-            })
+            let k = self.len.len();
+            let mut b = StepBatch {
+                obs: Vec::new(),
+                reward: vec![0.0; k],
+                terminated: vec![false; k],
+                truncated: vec![false; k],
+            };
+            for i in 0..k {
+                if self.t[i] < self.len[i] {
+                    self.t[i] += 1;
+                    b.reward[i] = actions[i];
+                    let end = self.t[i] == self.len[i];
+                    b.terminated[i] = end && self.terminal[i];
+                    b.truncated[i] = end && !self.terminal[i];
+                }
+                b.obs.extend(std::iter::repeat_n(self.t[i] as f32, self.spec.obs_dim));
+            }
+            Ok(b)
         }
     }
 
     #[test]
     fn run_episodes_sums_each_envs_rewards_to_the_episode_end() {
         let spec = TaskSpec::of("cartpole-balance", 2).unwrap();
-        let mut env = Counter { spec, t: 0, len: 4 };
+        let mut env = Counter { spec, t: vec![0; 2], len: vec![4, 4], terminal: vec![false; 2] };
         let mut frames = 0;
         let returns = run_episodes(
             &mut env,
             |obs| Ok(vec![1.0 + obs[0], 0.5]),
-            |_| {
+            |_, _| {
                 frames += 1;
                 Ok(())
             },
@@ -201,5 +234,35 @@ mod tests {
         assert_eq!(returns, vec![10.0, 2.0]);
         assert_eq!(frames, 5, "one after the reset, one per step");
         assert_eq!(mean_std(&[1.0, 3.0]), (2.0, 1.0));
+    }
+
+    #[test]
+    fn run_episodes_runs_each_episode_to_its_own_end() {
+        // Env 1 terminates after 2 steps, env 0 is truncated after 5, env 2 terminates
+        // after 3: every return counts its own episode's steps, none is cut at the first
+        // end, and the policy never sees a parked env's reward.
+        let spec = TaskSpec::of("cartpole-balance", 2).unwrap();
+        let od = spec.obs_dim;
+        let mut env = Counter {
+            spec,
+            t: vec![0; 3],
+            len: vec![5, 2, 3],
+            terminal: vec![false, true, true],
+        };
+        let mut seen = Vec::new();
+        let returns = run_episodes(
+            &mut env,
+            |_| Ok(vec![1.0, 10.0, 100.0]),
+            |_, ended| {
+                seen.push(ended.to_vec());
+                Ok(())
+            },
+        )
+        .unwrap();
+        assert_eq!(returns, vec![5.0, 20.0, 300.0]);
+        assert_eq!(seen.len(), 6, "the reset and five steps, until the longest episode ends");
+        assert_eq!(seen[2], vec![false, true, false]);
+        assert_eq!(seen[3], vec![false, true, true]);
+        assert_eq!(env.step(&[1.0; 3]).unwrap().obs[od], 2.0, "env 1 stays parked");
     }
 }

@@ -1,9 +1,10 @@
 //! Shared parts of iqrl: what the learner and the actors both need.
 //!
 //! - [`config`]: the one TOML run configuration, presets applied, `--set` overrides.
-//! - [`tasks`]: task names, tiers and per-task presets.
+//! - [`tasks`]: task names (dm_control, `gym:`, `py:`), tiers and per-task presets.
 //! - [`task_spec`]: [`TaskSpec`], a task's sizes, bounds, episode length, action repeat
-//!   and observation keys; [`task_table`]: dm_control's specs of every task.
+//!   and observation keys; [`task_table`]: dm_control's specs of every task;
+//!   [`gym_table`]: Gymnasium's MuJoCo tasks with their specs and our presets.
 //! - [`env`]: the [`env::BatchEnv`] trait (K environments in lockstep), the run's
 //!   environment seeds and the evaluation routine everyone shares.
 //! - [`fsq`]: Finite Scalar Quantization (Mentzer et al. 2023).
@@ -18,6 +19,7 @@ pub mod config;
 pub mod env;
 pub mod error;
 pub mod fsq;
+pub mod gym_table;
 pub mod nets;
 pub mod proto;
 pub mod rundir;

@@ -128,6 +128,7 @@ impl RunDir {
     /// `parent/<task>-s<seed>-<YYYYmmdd-HHMMSS>`, with `-2`, `-3`, ... appended when two
     /// runs start within the same second.
     fn fresh_path(parent: &Path, task: &str, seed: u64) -> PathBuf {
+        let task = dir_name(task);
         let base = format!("{task}-s{seed}-{}", utc_stamp(std::time::SystemTime::now()));
         let mut p = parent.join(&base);
         let mut n = 2;
@@ -137,6 +138,19 @@ impl RunDir {
         }
         p
     }
+}
+
+/// A task name as one path component: `gym:Hopper-v5` is `gym-Hopper-v5`,
+/// `py:/home/me/env.py:make` is `py-home-me-env.py-make` (no colons, no slashes).
+pub fn dir_name(task: &str) -> String {
+    let mut out = String::with_capacity(task.len());
+    for c in task.chars() {
+        let c = if c == ':' || c == '/' || c == '\\' || c.is_whitespace() { '-' } else { c };
+        if !(c == '-' && out.ends_with('-')) {
+            out.push(c);
+        }
+    }
+    out.trim_matches('-').to_string()
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename, so a reader never
@@ -202,6 +216,12 @@ mod tests {
         assert!(a.checkpoints_dir().is_dir() && a.tb_dir().is_dir() && a.logs_dir().is_dir());
         let opened = RunDir::open(a.root()).unwrap();
         assert_eq!(opened.read_config().unwrap(), cfg);
+        cfg.train.task = "py:/home/me/my env.py:make".into();
+        let c = RunDir::create(&cfg, None).unwrap();
+        assert_eq!(c.root().parent().unwrap(), tmp.path(), "one folder, not nested ones");
+        let name = c.root().file_name().unwrap().to_str().unwrap().to_string();
+        assert!(name.starts_with("py-home-me-my-env.py-make-s7-"), "{name}");
+        assert_eq!(dir_name("gym:Hopper-v5"), "gym-Hopper-v5");
     }
 
     #[test]

@@ -2,16 +2,23 @@
 //! task's shape, in one type: observation and action sizes, action bounds, episode
 //! length, action repeat and the observation keys in flattening order.
 //!
-//! [`TaskSpec::of`] reads it from the static table of dm_control's specs
-//! ([`crate::task_table`]), so nothing here needs Python; the actor builds the same
-//! type from live dm_control (`iqrl_actor::env::describe`), and its spec test checks
-//! that the two agree for every task.
+//! [`TaskSpec::of`] reads it from the static tables of dm_control's and Gymnasium's
+//! specs ([`crate::task_table`], [`crate::gym_table`]), so nothing here needs Python;
+//! the actor builds the same type from the live environments
+//! (`iqrl_actor::env::describe`), and its spec tests check that the two agree for every
+//! task. A custom environment (`py:`) has no table entry: its sizes come from the run's
+//! config (`[custom_env]`, filled by a probe of the environment), read by
+//! [`TaskSpec::of_config`].
 
 use serde::Serialize;
 
+use crate::config::Config;
 use crate::error::{CommonError, Result};
-use crate::task_table::{Bounds, TaskEntry};
-use crate::tasks;
+use crate::task_table::Bounds;
+use crate::tasks::{self, Source};
+
+/// The one observation key of an environment with a flat array observation.
+pub const FLAT_OBS_KEY: &str = "observation";
 
 /// The shape of one task at one action repeat.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -26,8 +33,8 @@ pub struct TaskSpec {
     pub action_low: Vec<f32>,
     /// Upper action bounds, one per action dimension.
     pub action_high: Vec<f32>,
-    /// dm_control's episode length in env steps (`None`: no time limit, the two `lqr`
-    /// tasks, which end only on termination).
+    /// The episode's time limit in env steps (`None`: no time limit, as dm_control's
+    /// two `lqr` tasks, which end only on termination).
     pub episode_env_steps: Option<u64>,
     /// Env steps per agent step.
     pub action_repeat: u32,
@@ -36,17 +43,61 @@ pub struct TaskSpec {
 }
 
 impl TaskSpec {
-    /// The spec of `task` (a user-facing or dm_control name, see [`tasks::find`]) at
-    /// `action_repeat`, from the static table.
+    /// The spec of `task` (a user-facing or dm_control name or a `gym:` id, see
+    /// [`tasks::find`]) at `action_repeat`, from the static tables. A custom (`py:`)
+    /// environment has no entry: [`TaskSpec::of_config`] reads its spec.
     pub fn of(task: &str, action_repeat: u32) -> Result<Self> {
         let t = tasks::find(task)?;
-        let entry = tasks::entry(&t);
+        match t.source {
+            Source::DmControl => {
+                let entry = tasks::entry(&t);
+                Self::from_layout(
+                    &t.name,
+                    entry.obs.iter().map(|(k, s)| (k.to_string(), s.to_vec())).collect(),
+                    bounds(entry.bounds, entry.action_dim),
+                    entry.env_steps,
+                    action_repeat,
+                )
+            }
+            Source::Gym => {
+                let e = crate::gym_table::find(&t.task).expect("find resolved it");
+                Self::from_layout(
+                    &t.name,
+                    vec![(FLAT_OBS_KEY.to_string(), vec![e.obs_dim])],
+                    bounds(e.bounds, e.action_dim),
+                    Some(e.env_steps),
+                    action_repeat,
+                )
+            }
+            Source::Python => Err(CommonError::Config(format!(
+                "task `{}`: the sizes of a custom environment are not in any table; they \
+                 come from the run config's [custom_env] section (`iqrl train`, `iqrl local` \
+                 and `iqrl learner` with Python fill it by loading the environment once; \
+                 `iqrl tasks --probe {}` prints it for a learner without Python)",
+                t.name, t.name
+            ))),
+        }
+    }
+
+    /// The spec of the task `cfg` trains, at its action repeat: from the tables, or
+    /// for a custom environment from `cfg.custom_env`.
+    pub fn of_config(cfg: &Config) -> Result<Self> {
+        let (task, repeat) = (&cfg.train.task, cfg.train.action_repeat);
+        let t = tasks::find(task)?;
+        if t.source != Source::Python {
+            return Self::of(task, repeat);
+        }
+        let c = &cfg.custom_env;
+        if c.obs_dim == 0 {
+            return Self::of(task, repeat);
+        }
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
         Self::from_layout(
             &t.name,
-            entry.obs.iter().map(|(k, s)| (k.to_string(), s.to_vec())).collect(),
-            bounds(entry),
-            entry.env_steps,
-            action_repeat,
+            vec![(FLAT_OBS_KEY.to_string(), vec![c.obs_dim])],
+            (f32s(&c.action_low), f32s(&c.action_high)),
+            (c.episode_env_steps > 0).then_some(c.episode_env_steps),
+            repeat,
         )
     }
 
@@ -90,10 +141,10 @@ impl TaskSpec {
     }
 }
 
-/// The bounds of an entry as two vectors of `action_dim` values.
-fn bounds(e: &TaskEntry) -> (Vec<f32>, Vec<f32>) {
-    match e.bounds {
-        Bounds::Uniform(lo, hi) => (vec![lo; e.action_dim], vec![hi; e.action_dim]),
+/// Bounds as two vectors of `action_dim` values.
+fn bounds(b: Bounds, action_dim: usize) -> (Vec<f32>, Vec<f32>) {
+    match b {
+        Bounds::Uniform(lo, hi) => (vec![lo; action_dim], vec![hi; action_dim]),
         Bounds::PerDimension(lo, hi) => (lo.to_vec(), hi.to_vec()),
     }
 }
@@ -118,7 +169,7 @@ mod tests {
     #[test]
     fn every_table_entry_is_consistent() {
         for e in TASKS {
-            let (lo, hi) = bounds(e);
+            let (lo, hi) = bounds(e.bounds, e.action_dim);
             assert_eq!((lo.len(), hi.len()), (e.action_dim, e.action_dim), "{}", e.task);
             assert!(lo.iter().zip(&hi).all(|(l, h)| l < h), "{}-{}", e.domain, e.task);
         }
@@ -130,5 +181,36 @@ mod tests {
         assert!(e.contains("walker-walk"), "{e}");
         let e = TaskSpec::of("walker-walk", 0).unwrap_err().to_string();
         assert!(e.contains("action_repeat"), "{e}");
+    }
+
+    #[test]
+    fn gym_sizes_follow_from_their_table() {
+        let h = TaskSpec::of("gym:Hopper-v5", 1).unwrap();
+        assert_eq!((h.obs_dim, h.action_dim, h.episode_agent_steps()), (11, 3, Some(1000)));
+        assert_eq!(h.obs_keys, vec![(FLAT_OBS_KEY.to_string(), vec![11])]);
+        let p = TaskSpec::of("gym:InvertedPendulum-v5", 1).unwrap();
+        assert_eq!((p.action_low.clone(), p.action_high.clone()), (vec![-3.0], vec![3.0]));
+        for e in crate::gym_table::GYM_TASKS {
+            let (lo, hi) = bounds(e.bounds, e.action_dim);
+            assert!(lo.iter().zip(&hi).all(|(l, h)| l < h), "{}", e.id);
+        }
+    }
+
+    #[test]
+    fn custom_sizes_come_from_the_config() {
+        let mut cfg = Config::default();
+        cfg.train.task = "py:my_envs:make".into();
+        let e = TaskSpec::of_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("[custom_env]") && e.contains("iqrl tasks --probe py:my_envs:make"), "{e}");
+        cfg.custom_env.obs_dim = 5;
+        cfg.custom_env.action_low = vec![-2.0, -1.0];
+        cfg.custom_env.action_high = vec![2.0, 0.5];
+        cfg.custom_env.episode_env_steps = 200;
+        let s = TaskSpec::of_config(&cfg).unwrap();
+        assert_eq!((s.obs_dim, s.action_dim, s.episode_agent_steps()), (5, 2, Some(100)));
+        assert_eq!((s.task.as_str(), s.action_high.clone()), ("py:my_envs:make", vec![2.0, 0.5]));
+        // Other tasks ignore the section and read the tables.
+        cfg.train.task = "walker-walk".into();
+        assert_eq!(TaskSpec::of_config(&cfg).unwrap(), TaskSpec::of("walker-walk", 2).unwrap());
     }
 }

@@ -4,8 +4,9 @@
 //! seeded like the trainer's evaluator (`env_seed(run seed, EVAL_ACTOR_ID, i)`) and with
 //! the trainer's evaluation routine ([`run_episodes`]), and prints the mean and
 //! population std of the undiscounted return. `--video FILE`
-//! renders episode 0 from camera 0: `.mp4` (H.264 through Debian's `ffmpeg`, raw RGB
-//! frames piped to it) or `.gif` (encoded in-process, no external program).
+//! renders episode 0 from camera 0 (a Gymnasium task's own default view) until it ends:
+//! `.mp4` (H.264 through Debian's `ffmpeg`, raw RGB frames piped to it) or `.gif`
+//! (encoded in-process, no external program).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -72,6 +73,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let mut env = VecEnv::with_seeds(&t.task, &seeds, t.action_repeat)?;
     let (w, h) = a.video_size;
     let mut frames: Vec<Frame> = Vec::new();
+    let mut done_0 = false;
     let od = loaded.spec.obs_dim as i64;
     let returns = run_episodes(
         &mut env,
@@ -80,10 +82,12 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             let a_t = loaded.policy.act(&Tensor::from_slice(obs).view([k, od]), 0.0);
             Ok(Vec::try_from(a_t.flatten(0, -1))?)
         },
-        |env| {
-            if video.is_some() {
+        |env, ended| {
+            // Frames of episode 0 up to its last step; the others may run on after it.
+            if video.is_some() && !done_0 {
                 frames.push(env.render(0, h, w)?);
             }
+            done_0 = ended[0];
             Ok(())
         },
     )

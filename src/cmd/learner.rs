@@ -119,7 +119,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
             (cfg, run, false)
         }
     };
-    let spec = TaskSpec::of(&cfg.train.task, cfg.train.action_repeat)?;
+    let spec = TaskSpec::of_config(&cfg)?;
     let (backend, state) = AgentBackend::open(&cfg, &spec, &run, resumed)?;
     let security = Security {
         token: read_token(a.token_file.as_deref())?,

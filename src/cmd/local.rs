@@ -88,7 +88,8 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
         Some(d) => d.clone(),
         None => {
             let stamp = iqrl_common::rundir::utc_stamp(std::time::SystemTime::now());
-            PathBuf::from("runs").join(format!("{task}-local-{stamp}"))
+            let name = iqrl_common::rundir::dir_name(&task);
+            PathBuf::from("runs").join(format!("{name}-local-{stamp}"))
         }
     };
     let logs = run_dir.join("logs");

@@ -28,7 +28,7 @@ use iqrl_common::config::{Config, Override};
 pub enum Command {
     /// Print the fully resolved configuration of a run as TOML.
     Config(config::ConfigArgs),
-    /// List every dm_control task with its observation and action sizes and tier.
+    /// List every dm_control and Gymnasium task with its sizes and tier, or probe one.
     Tasks(tasks::TasksArgs),
     /// Train in one process: collect an episode, update, evaluate (paper Algorithm 1).
     #[cfg(feature = "python")]
@@ -89,8 +89,8 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
 /// The flags every command that builds a run configuration takes.
 #[derive(Debug, Clone, Args)]
 pub struct ConfigFlags {
-    /// Task as `domain-task` (see `iqrl tasks`); its preset is applied before the file
-    /// and the overrides.
+    /// Task as `domain-task` or `gym:<Id>` (see `iqrl tasks`), or your own environment as
+    /// `py:MODULE:FUNCTION`; its preset is applied before the file and the overrides.
     #[arg(long)]
     pub task: Option<String>,
     /// A TOML file with any subset of the config's keys.
@@ -102,10 +102,12 @@ pub struct ConfigFlags {
 }
 
 impl ConfigFlags {
-    /// Resolves defaults, preset, file and overrides (plus `extra`, applied last).
+    /// Resolves defaults, preset, file and overrides (plus `extra`, applied last); for a
+    /// custom (`py:`) environment, fills an empty `[custom_env]` from one instance of it.
     pub fn resolve(&self, extra: &[Override]) -> anyhow::Result<Config> {
         let mut all = self.set.clone();
         all.extend_from_slice(extra);
-        Ok(Config::resolve(self.task.as_deref(), self.config.as_deref(), &all)?)
+        let cfg = Config::resolve(self.task.as_deref(), self.config.as_deref(), &all)?;
+        tasks::fill_custom_env(cfg)
     }
 }

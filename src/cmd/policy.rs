@@ -56,7 +56,7 @@ impl LoadedPolicy {
             }
         }
         let ckpt = find_checkpoint(&run, which)?;
-        let spec = TaskSpec::of(&cfg.train.task, cfg.train.action_repeat)?;
+        let spec = TaskSpec::of_config(&cfg)?;
         let mut agent = Agent::new(&cfg, &spec, Device::Cpu)?;
         let (extra, _) = checkpoint::load(&ckpt, &mut agent).map_err(|e| {
             anyhow::anyhow!(

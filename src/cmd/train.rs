@@ -1,6 +1,7 @@
 //! `iqrl train`: the synchronous trainer (paper Algorithm 1 in one process) on
-//! dm_control: K = `system.envs_per_actor` training environments (actor 0 of the run's
-//! seeds) and one evaluation environment per `train.eval_episodes`. `--resume RUN_DIR`
+//! dm_control, Gymnasium or a custom environment: K = `system.envs_per_actor` training
+//! environments (actor 0 of the run's seeds) and one evaluation environment per
+//! `train.eval_episodes`. `--resume RUN_DIR`
 //! continues an interrupted run from its latest checkpoint, with the config stored there.
 
 use anyhow::{bail, Context};
@@ -80,6 +81,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let env = VecEnv::new(&t.task, cfg.system.envs_per_actor, t.seed, 0, t.action_repeat)?;
     let eval_seeds = env_seeds(t.seed, EVAL_ACTOR_ID, t.eval_episodes.max(1) as usize);
     let eval_env = VecEnv::with_seeds(&t.task, &eval_seeds, t.action_repeat)?;
+    iqrl_actor::env::check_same_shape(env.spec(), &iqrl_common::TaskSpec::of_config(&cfg)?)?;
     let mut trainer = match a.resume {
         Some(_) => {
             let root = run.root().display().to_string();

@@ -3,7 +3,8 @@ interpreter; see actor/src/env.rs).
 
 One call per batch step: K environments are stepped with action repeat and their
 observations flattened into one contiguous float32 buffer, so the Rust side crosses
-into Python once per agent step, not K x keys times.
+into Python once per agent step, not K x keys times. An environment whose episode has
+ended is parked (not stepped, reward 0, both flags 0) until reset() or reset_some().
 
 Flattening: the observation OrderedDict's own key order (the order the task's
 get_observation inserts them, which is also what the authors' flatten uses), each
@@ -82,23 +83,31 @@ class Batch:
             raise ValueError(f"observation of env {i} has {n} values, spec says {self.obs_dim}")
         np.concatenate(parts, out=self.obs[i], casting="same_kind")
 
+    def _reset(self, i):
+        self._flatten(i, self.envs[i].reset().observation)
+        self.ended[i] = False
+        self.reward[i] = self.terminated[i] = self.truncated[i] = 0.0
+
     def reset(self):
         """Resets all K envs; returns the float32 buffer (only the obs part is meaningful)."""
-        for i, env in enumerate(self.envs):
-            self._flatten(i, env.reset().observation)
-            self.ended[i] = False
-        self.reward[:] = 0.0
-        self.terminated[:] = 0.0
-        self.truncated[:] = 0.0
+        for i in range(len(self.envs)):
+            self._reset(i)
+        return self.out
+
+    def reset_some(self, which):
+        """Resets the envs `which`; the others keep their rows."""
+        for i in which:
+            self._reset(int(i))
         return self.out
 
     def step(self, action_bytes):
-        """Steps every env `repeat` times (fewer at an episode end) with its action row."""
+        """Steps every env whose episode goes on `repeat` times (fewer at its end)."""
         actions = np.frombuffer(action_bytes, dtype=np.float32)
         actions = actions.reshape(len(self.envs), self.action_dim).astype(np.float64)
         for i, env in enumerate(self.envs):
             if self.ended[i]:
-                raise RuntimeError(f"env {i} stepped after its episode ended; call reset()")
+                self.reward[i] = self.terminated[i] = self.truncated[i] = 0.0
+                continue
             a = actions[i]
             total = 0.0
             for _ in range(self.repeat):
@@ -150,6 +159,6 @@ class Batch:
         return ""
 
     def render(self, i, height, width, camera_id):
-        """RGB frame (height x width x 3 uint8, as bytes) of env i's current state."""
+        """(height, width, RGB bytes) of env i's current state."""
         frame = self.envs[i].physics.render(height=height, width=width, camera_id=camera_id)
-        return np.ascontiguousarray(frame, dtype=np.uint8).tobytes()
+        return int(height), int(width), np.ascontiguousarray(frame, dtype=np.uint8).tobytes()

@@ -1,6 +1,8 @@
 //! The embedded CPython interpreter: finding the project's virtual environment,
-//! starting the interpreter once per process, importing dm_control and the helper
-//! module (`dmc_helper.py`), and turning Python exceptions into [`ActorError`]s.
+//! starting the interpreter once per process, importing the helper modules
+//! (`dmc_helper.py` with dm_control, `env_helper.py` for Gymnasium and custom
+//! environments, each on first use), and turning Python exceptions into
+//! [`ActorError`]s.
 //!
 //! The interpreter does not see the venv by itself (it is libpython inside a Rust
 //! binary, not `.venv/bin/python`), so start-up puts the venv's site-packages first on
@@ -17,8 +19,12 @@ use pyo3::types::PyModule;
 
 use crate::error::{ActorError, Result};
 
-/// Source of the helper module that steps and flattens K environments per call.
+/// Source of the helper module that steps and flattens K dm_control environments per
+/// call.
 const HELPER_SRC: &str = include_str!("dmc_helper.py");
+/// The same for Gymnasium and custom environments (imports gymnasium only when a `gym:`
+/// task is loaded).
+const ENV_HELPER_SRC: &str = include_str!("env_helper.py");
 
 /// Start-up code: sys.path, MUJOCO_GL; run before dm_control is first imported.
 const BOOTSTRAP: &str = r#"
@@ -44,9 +50,13 @@ def iqrl_bootstrap(venv, mujoco_gl):
     return os.environ["MUJOCO_GL"]
 "#;
 
-/// The helper module, imported once per process (an `Err` is kept and repeated: a
-/// missing dm_control does not fix itself while the process runs).
+/// The started interpreter (`MUJOCO_GL` as set), once per process (an `Err` is kept and
+/// repeated: a missing venv does not fix itself while the process runs).
+static INTERPRETER: OnceLock<std::result::Result<String, String>> = OnceLock::new();
+/// The dm_control helper module, imported once per process (so is an `Err`).
 static HELPER: OnceLock<std::result::Result<Py<PyModule>, String>> = OnceLock::new();
+/// The Gymnasium and custom environments' helper module, likewise.
+static ENV_HELPER: OnceLock<std::result::Result<Py<PyModule>, String>> = OnceLock::new();
 
 /// The Python environment to use: `IQRL_PYTHON_ENV`, else the build-time venv.
 pub fn venv_dir() -> PathBuf {
@@ -84,7 +94,8 @@ fn setup_error(what: &str, venv: &Path, detail: &str) -> String {
     )
 }
 
-fn start() -> std::result::Result<Py<PyModule>, String> {
+/// Starts the interpreter with the venv on `sys.path`; returns `MUJOCO_GL`.
+fn start() -> std::result::Result<String, String> {
     let venv = venv_dir();
     if !venv.join("pyvenv.cfg").exists() {
         return Err(setup_error("no Python environment found", &venv, "pyvenv.cfg is missing"));
@@ -101,30 +112,75 @@ fn start() -> std::result::Result<Py<PyModule>, String> {
             .map_err(|e| {
                 setup_error("cannot use the Python environment", &venv, &format_py_err(py, &e))
             })?;
-        let helper =
-            PyModule::from_code(py, &cstring(HELPER_SRC), c"dmc_helper.py", c"iqrl_dmc_helper")
-                .map_err(|e| {
-                    // MUJOCO_GL picks dm_control's OpenGL backend at import time, so a
-                    // backend whose libraries are missing fails the import itself.
-                    let what = format!("cannot import dm_control with MUJOCO_GL={gl}");
-                    setup_error(&what, &venv, &format_py_err(py, &e))
-                })?;
         tracing::debug!(venv = %venv.display(), mujoco_gl = %gl, "embedded Python ready");
-        Ok(helper.unbind())
+        Ok(gl)
     })
+}
+
+/// Imports one helper module (the interpreter started).
+fn import_helper(
+    gl: &str,
+    src: &str,
+    file: &std::ffi::CStr,
+    name: &std::ffi::CStr,
+    what: &str,
+) -> std::result::Result<Py<PyModule>, String> {
+    Python::attach(|py| {
+        PyModule::from_code(py, &cstring(src), file, name).map(Bound::unbind).map_err(|e| {
+            // MUJOCO_GL picks dm_control's OpenGL backend at import time, so a backend
+            // whose libraries are missing fails the import itself.
+            let what = format!("cannot import {what} with MUJOCO_GL={gl}");
+            setup_error(&what, &venv_dir(), &format_py_err(py, &e))
+        })
+    })
+}
+
+fn interpreter() -> Result<&'static str> {
+    INTERPRETER
+        .get_or_init(start)
+        .as_ref()
+        .map(String::as_str)
+        .map_err(|e| ActorError::PythonSetup(e.clone()))
 }
 
 fn cstring(s: &str) -> CString {
     CString::new(s).expect("embedded Python source has no NUL bytes")
 }
 
-/// Runs `f` with the GIL held and the helper module; starts the interpreter on first use.
+/// Runs `f` with the GIL held and the dm_control helper module; starts the interpreter
+/// on first use.
 pub fn with_helper<R>(
     f: impl for<'py> FnOnce(Python<'py>, &Bound<'py, PyModule>) -> Result<R>,
 ) -> Result<R> {
-    let helper =
-        HELPER.get_or_init(start).as_ref().map_err(|e| ActorError::PythonSetup(e.clone()))?;
+    let gl = interpreter()?;
+    let helper = HELPER
+        .get_or_init(|| {
+            import_helper(gl, HELPER_SRC, c"dmc_helper.py", c"iqrl_dmc_helper", "dm_control")
+        })
+        .as_ref()
+        .map_err(|e| ActorError::PythonSetup(e.clone()))?;
     Python::attach(|py| f(py, helper.bind(py)))
+}
+
+/// Runs `f` with the GIL held and the helper module of Gymnasium and custom
+/// environments; starts the interpreter on first use.
+pub fn with_env_helper<R>(
+    f: impl for<'py> FnOnce(Python<'py>, &Bound<'py, PyModule>) -> Result<R>,
+) -> Result<R> {
+    let gl = interpreter()?;
+    let helper = ENV_HELPER
+        .get_or_init(|| {
+            import_helper(gl, ENV_HELPER_SRC, c"env_helper.py", c"iqrl_env_helper", "numpy")
+        })
+        .as_ref()
+        .map_err(|e| ActorError::PythonSetup(e.clone()))?;
+    Python::attach(|py| f(py, helper.bind(py)))
+}
+
+/// Runs `f` with the GIL held (the interpreter started).
+pub fn with_gil<R>(f: impl for<'py> FnOnce(Python<'py>) -> Result<R>) -> Result<R> {
+    interpreter()?;
+    Python::attach(f)
 }
 
 /// The exception's type, message and, for errors from inside dm_control, the

@@ -1,19 +1,20 @@
-//! [`VecEnv`]: K dm_control environments of one task stepped in lockstep, one Python
-//! call per batch step.
+//! [`VecEnv`]: K environments of one task (dm_control, Gymnasium or custom) stepped in
+//! lockstep, one Python call per batch step.
 
 use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
 use iqrl_common::env::{env_seeds, BatchEnv, EnvError};
+use iqrl_common::tasks::Source;
 use iqrl_common::TaskSpec;
 
-use super::{check_repeat, python, task_spec, Frame, StepBatch};
+use super::{check_repeat, helper_kind, python, task_spec, Frame, StepBatch};
 use crate::error::{ActorError, Result};
 
 /// K environments of one task. The caller runs its policy for all K rows at once,
-/// then [`VecEnv::step`]s them; after an episode end it calls [`VecEnv::reset`]
-/// (dm_control's fixed time limit makes all K end on the same step).
+/// then [`VecEnv::step`]s them; an env whose episode ended is parked until
+/// [`VecEnv::reset`] (all K) or [`VecEnv::reset_some`] starts it again.
 pub struct VecEnv {
     spec: TaskSpec,
     num_envs: usize,
@@ -47,7 +48,8 @@ impl VecEnv {
         Self::with_seeds(task, &env_seeds(run_seed, actor_id, num_envs), action_repeat)
     }
 
-    /// Loads one environment per seed (given directly to dm_control's `random`).
+    /// Loads one environment per seed (given directly to dm_control's `random`, or to a
+    /// Gymnasium environment's first `reset(seed=)`).
     pub fn with_seeds(task: &str, seeds: &[u64], action_repeat: u32) -> Result<Self> {
         check_repeat(action_repeat)?;
         if seeds.is_empty() {
@@ -59,17 +61,21 @@ impl VecEnv {
             )));
         }
         let t = iqrl_common::tasks::find(task)?;
-        let (batch, spec) = python::with_helper(|py, helper| {
+        // dm_control: Batch(domain, task, ...); the others: Batch(kind, id or factory, ...).
+        let first = if t.source == Source::DmControl { t.domain.as_str() } else { helper_kind(&t) };
+        let load = |py: Python<'_>, helper: &Bound<'_, pyo3::types::PyModule>| {
             let batch = helper
                 .getattr("Batch")
-                .and_then(|c| {
-                    c.call1((t.domain.as_str(), t.task.as_str(), seeds.to_vec(), action_repeat))
-                })
+                .and_then(|c| c.call1((first, t.task.as_str(), seeds.to_vec(), action_repeat)))
                 .map_err(|e| python::py_err(py, &t.name, e))?;
             let d = batch.getattr("spec").map_err(|e| python::py_err(py, &t.name, e))?;
             let spec = task_spec(py, &t.name, &d, action_repeat)?;
             Ok((batch.unbind(), spec))
-        })?;
+        };
+        let (batch, spec) = match t.source {
+            Source::DmControl => python::with_helper(load)?,
+            Source::Gym | Source::Python => python::with_env_helper(load)?,
+        };
         tracing::debug!(task = %t.name, num_envs = seeds.len(), obs_dim = spec.obs_dim,
             action_dim = spec.action_dim, "environments loaded");
         Ok(Self {
@@ -81,7 +87,7 @@ impl VecEnv {
         })
     }
 
-    /// The task's spec, as this dm_control states it.
+    /// The task's spec, as the live environment states it.
     pub fn spec(&self) -> &TaskSpec {
         &self.spec
     }
@@ -91,7 +97,7 @@ impl VecEnv {
         self.num_envs
     }
 
-    /// The dm_control seed of each env.
+    /// The seed of each env.
     pub fn seeds(&self) -> &[u64] {
         &self.seeds
     }
@@ -106,13 +112,39 @@ impl VecEnv {
         Ok(buf)
     }
 
-    /// Steps every env with its row of `actions` (`K * action_dim`, row-major, each
-    /// within the spec bounds) repeated `action_repeat` times.
+    /// Starts a new episode in the envs `which` only (distinct indices below K); returns
+    /// their first observations (`which.len() * obs_dim`, in the order of `which`).
+    pub fn reset_some(&mut self, which: &[usize]) -> Result<Vec<f32>> {
+        let k = self.num_envs;
+        let mut seen = vec![false; k];
+        for &i in which {
+            if i >= k || std::mem::replace(&mut seen[i], true) {
+                return Err(ActorError::EnvUsage(format!(
+                    "{}: reset_some({which:?}) needs distinct env indices below {k}",
+                    self.spec.task
+                )));
+            }
+        }
+        let buf = self.call("reset_some", (which.to_vec(),))?;
+        let od = self.spec.obs_dim;
+        let mut out = Vec::with_capacity(which.len() * od);
+        for &i in which {
+            out.extend_from_slice(&buf[i * od..(i + 1) * od]);
+            self.ended[i] = false;
+        }
+        Ok(out)
+    }
+
+    /// Steps every env whose episode goes on with its row of `actions` (`K *
+    /// action_dim`, row-major, each within the spec bounds, a parked env's too) repeated
+    /// `action_repeat` times; an env whose episode has ended is parked (its row repeats
+    /// the final observation, reward 0, neither flag). An error when every env's
+    /// episode has ended (or none has begun).
     pub fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
         self.check_actions(actions)?;
-        if let Some(i) = self.ended.iter().position(|&e| e) {
+        if self.ended.iter().all(|&e| e) {
             return Err(ActorError::EnvUsage(format!(
-                "{}: env {i} stepped before reset() or after its episode ended; call reset()",
+                "{}: stepped before reset() or after every episode ended; call reset()",
                 self.spec.task
             )));
         }
@@ -129,13 +161,16 @@ impl VecEnv {
             obs: buf[..n].to_vec(),
         };
         for i in 0..k {
-            self.ended[i] = batch.done(i);
+            self.ended[i] |= batch.done(i);
         }
         Ok(batch)
     }
 
-    /// The K environments' task generators (numpy `RandomState`s, which every reset
-    /// draws the initial state from) as JSON; restored by [`VecEnv::set_rng_state`].
+    /// The K environments' generators (dm_control's task `RandomState`s, a Gymnasium
+    /// environment's `np_random`, which every reset draws the initial state from) as
+    /// JSON; restored by [`VecEnv::set_rng_state`]. A custom environment whose generator
+    /// is neither is recorded as unknown (`null`), and a resumed run's resets of it may
+    /// differ.
     pub fn rng_state(&self) -> Result<String> {
         self.call_text("rng_state", ())
     }
@@ -166,7 +201,7 @@ impl VecEnv {
     where
         A: for<'py> pyo3::call::PyCallArgs<'py>,
     {
-        python::with_helper(|py, _| {
+        python::with_gil(|py| {
             let out = self
                 .batch
                 .bind(py)
@@ -182,7 +217,9 @@ impl VecEnv {
     }
 
     /// Renders env `env_index`'s current state from camera `camera_id` (MuJoCo's
-    /// numbering; -1 is the free camera).
+    /// numbering; -1 is the free camera). For a Gymnasium task camera 0 is the task's
+    /// own default view; a custom environment renders what its `render()` gives (at its
+    /// own size when it is not a MuJoCo environment of Gymnasium).
     pub fn render_camera(
         &self,
         env_index: usize,
@@ -197,22 +234,24 @@ impl VecEnv {
             )));
         }
         let task = &self.spec.task;
-        let rgb = python::with_helper(|py, _| {
+        let (h, w, rgb) = python::with_gil(|py| {
             let out = self
                 .batch
                 .bind(py)
                 .call_method1("render", (env_index, height, width, camera_id))
                 .map_err(|e| render_err(py, task, e))?;
-            let bytes = out.cast::<PyBytes>().map_err(|e| python::py_err(py, task, e.into()))?;
-            Ok(bytes.as_bytes().to_vec())
+            let (h, w, bytes): (usize, usize, Bound<'_, PyAny>) =
+                out.extract().map_err(|e| python::py_err(py, task, e))?;
+            let bytes = bytes.cast::<PyBytes>().map_err(|e| python::py_err(py, task, e.into()))?;
+            Ok((h, w, bytes.as_bytes().to_vec()))
         })?;
-        if rgb.len() != height * width * 3 {
+        if rgb.len() != h * w * 3 || h == 0 || w == 0 {
             return Err(ActorError::Python {
                 task: task.clone(),
-                message: format!("rendered {} bytes, expected {height}x{width}x3", rgb.len()),
+                message: format!("rendered {} bytes, expected {h}x{w}x3", rgb.len()),
             });
         }
-        Ok(Frame { height, width, rgb })
+        Ok(Frame { height: h, width: w, rgb })
     }
 
     /// Calls a method of the helper's `Batch` and copies its float32 buffer out.
@@ -278,6 +317,10 @@ impl BatchEnv for VecEnv {
 
     fn reset(&mut self) -> Result<Vec<f32>, EnvError> {
         Ok(VecEnv::reset(self)?)
+    }
+
+    fn reset_some(&mut self, which: &[usize]) -> Result<Vec<f32>, EnvError> {
+        Ok(VecEnv::reset_some(self, which)?)
     }
 
     fn step(&mut self, actions: &[f32]) -> Result<StepBatch, EnvError> {

@@ -3,7 +3,8 @@
 //!
 //! Per training episode (K = `system.envs_per_actor` environments in lockstep; the
 //! paper's setting is K = 1):
-//! 1. collect one episode from each environment into the replay, with
+//! 1. collect one episode from each environment into the replay (each to its own end:
+//!    an environment whose episode ended first waits, parked, for the others), with
 //!    `train.random_policy` for the first `train.random_episodes` episodes (uniform random
 //!    actions, or the untrained actor with noise std `explore.std_start`) and afterwards
 //!    the actor with Gaussian noise of std `schedule x action scale` ([`crate::schedule`]);
@@ -11,7 +12,8 @@
 //!    deterministic episodes (run in lockstep) and the latent diagnostics on a replay
 //!    batch, one row of `eval.csv` (the row at the end of the random episodes is the
 //!    "start of training" row, before any update);
-//! 3. once the random episodes are done: `agent steps x K x train.utd` updates;
+//! 3. once the random episodes are done: `transitions x train.utd` updates, the
+//!    transitions of the K episodes just collected;
 //! 4. every `train.checkpoint_every_episodes` episodes, and at the first episode end
 //!    `train.checkpoint_every_minutes` after the last one: a checkpoint, replay included.
 //!
@@ -19,9 +21,10 @@
 //! checkpoint. On CPU the same seed gives the same `eval.csv`, and so does a run
 //! interrupted and continued from its latest checkpoint ([`SyncTrainer::resume`]).
 //!
-//! The trainer is generic over [`BatchEnv`]: the binary hands it dm_control
-//! (`iqrl_actor::env::VecEnv`), K training environments of actor 0 and one evaluation
-//! environment per evaluation episode, seeded `env_seed(seed, EVAL_ACTOR_ID, i)`.
+//! The trainer is generic over [`BatchEnv`]: the binary hands it dm_control, Gymnasium or
+//! custom environments (`iqrl_actor::env::VecEnv`), K training environments of actor 0
+//! and one evaluation environment per evaluation episode, seeded
+//! `env_seed(seed, EVAL_ACTOR_ID, i)`.
 
 mod resume;
 
@@ -155,15 +158,14 @@ impl<E: BatchEnv> SyncTrainer<E> {
     pub fn run(&mut self) -> Result<Vec<EvalRow>> {
         let t = self.cfg.train.clone();
         while self.env_step < t.env_steps {
-            let agent_steps = self.collect_episode()?;
+            let transitions = self.collect_episode()?;
             self.evaluated_last = false;
             if self.episode.is_multiple_of(t.eval_every_episodes as u64) {
                 self.evaluate()?;
                 self.evaluated_last = true;
             }
             if self.episode >= t.random_episodes as u64 {
-                let k = self.env.num_envs() as f64;
-                let n = (agent_steps as f64 * k * t.utd).round() as u64;
+                let n = (transitions as f64 * t.utd).round() as u64;
                 for _ in 0..n {
                     let stats = self.agent.update(&mut self.replay)?;
                     if stats.updates % self.cfg.system.log_every_updates.max(1) == 0 {
@@ -195,7 +197,8 @@ impl<E: BatchEnv> SyncTrainer<E> {
         (self.episode >= r).then(|| exploration_std(&self.cfg.explore, self.episode - r))
     }
 
-    /// One episode from every training environment; returns its agent steps.
+    /// One episode from every training environment, each to its own end; returns the
+    /// transitions collected (agent steps, all K envs together).
     fn collect_episode(&mut self) -> Result<usize> {
         let spec = self.env.spec().clone();
         let (k, od, ad) = (self.env.num_envs(), spec.obs_dim, spec.action_dim);
@@ -204,7 +207,8 @@ impl<E: BatchEnv> SyncTrainer<E> {
         for i in 0..k {
             self.replay.begin_episode(i as u64, &obs[i * od..(i + 1) * od])?;
         }
-        let mut steps = 0usize;
+        let mut transitions = 0usize;
+        let mut ended = vec![false; k];
         loop {
             let actions: Vec<f32> = match (std, self.cfg.train.random_policy) {
                 (Some(s), _) => self.agent.act(&obs, s),
@@ -219,7 +223,11 @@ impl<E: BatchEnv> SyncTrainer<E> {
                     .collect(),
             };
             let sb = self.env.step(&actions).map_err(LearnerError::Env)?;
+            let mut active = 0u64;
             for i in 0..k {
+                if ended[i] {
+                    continue;
+                }
                 self.replay.push(
                     i as u64,
                     &actions[i * ad..(i + 1) * ad],
@@ -228,31 +236,26 @@ impl<E: BatchEnv> SyncTrainer<E> {
                     sb.terminated[i],
                     sb.truncated[i],
                 )?;
+                ended[i] = sb.done(i);
+                active += 1;
             }
-            steps += 1;
-            self.env_step += (k as u64) * spec.action_repeat as u64;
-            let done = (0..k).filter(|&i| sb.done(i)).count();
-            if done == k {
+            transitions += active as usize;
+            self.env_step += active * spec.action_repeat as u64;
+            if ended.iter().all(|&e| e) {
                 break;
-            }
-            if done > 0 {
-                return Err(LearnerError::Replay(format!(
-                    "{}: environments ended at different steps; the synchronous trainer \
-                     needs episodes of one length (all dm_control tasks have 1000 steps)",
-                    spec.task
-                )));
             }
             obs = sb.obs;
         }
         self.episode += k as u64;
-        Ok(steps)
+        Ok(transitions)
     }
 
     /// Runs the deterministic evaluation episodes in lockstep and logs one row.
     fn evaluate(&mut self) -> Result<()> {
         let agent = &self.agent;
-        let returns = run_episodes(&mut self.eval_env, |obs| Ok(agent.act(obs, 0.0)), |_| Ok(()))
-            .map_err(LearnerError::Env)?;
+        let returns =
+            run_episodes(&mut self.eval_env, |obs| Ok(agent.act(obs, 0.0)), |_, _| Ok(()))
+                .map_err(LearnerError::Env)?;
         let (mean, std) = mean_std(&returns);
         let n = diagnostic_batch(&self.agent);
         let diagnostics = diagnose(&self.agent, &self.replay, n, &mut self.rng)?;

@@ -1,6 +1,9 @@
 //! `iqrl bench env`: agent steps/s through the actor layer ([`VecEnv`]) next to a plain
-//! Python dm_control loop (`bench/env_plain.py`, run by the venv's Python as a child
-//! process) on the same task, seeds, K and fixed action pattern, in the same run.
+//! Python loop of the same environments (`bench/env_plain.py` for dm_control,
+//! `bench/env_plain_gym.py` for Gymnasium and custom Gymnasium-style environments, run by
+//! the venv's Python as a child process) on the same task, seeds, K and fixed action
+//! pattern, in the same run. An env whose episode ends is reset on its own, on both
+//! sides.
 //!
 //! The fixed policy is a deterministic pattern in the action bounds (no network), so
 //! the ratio measures what the Rust layer adds to stepping. Rounds alternate between
@@ -15,6 +18,7 @@ use anyhow::Context;
 use clap::Args;
 use iqrl_actor::env::VecEnv;
 use iqrl_common::env::env_seeds;
+use iqrl_common::tasks::Source;
 
 /// Golden-ratio step of the action pattern (same constant as bench/env_plain.py).
 const GOLDEN: f64 = 0.618_033_988_749_894_9;
@@ -22,7 +26,7 @@ const GOLDEN: f64 = 0.618_033_988_749_894_9;
 /// Flags of this command.
 #[derive(Debug, Args)]
 pub struct BenchEnvArgs {
-    /// Task as `domain-task`.
+    /// Task as `domain-task`, `gym:<Id>` or `py:MODULE:FUNCTION`.
     #[arg(long, default_value = "walker-walk")]
     task: String,
     /// Environments stepped together (K).
@@ -61,12 +65,17 @@ pub fn run(a: BenchEnvArgs) -> anyhow::Result<()> {
     let seeds = env_seeds(a.seed, 0, a.envs);
     let mut env = VecEnv::with_seeds(&task.name, &seeds, a.action_repeat)?;
     let spec = env.spec().clone();
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("bench/env_plain.py");
+    let (script, first) = match task.source {
+        Source::DmControl => ("bench/env_plain.py", task.domain.clone()),
+        Source::Gym => ("bench/env_plain_gym.py", "gym".to_string()),
+        Source::Python => ("bench/env_plain_gym.py", "py".to_string()),
+    };
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(script);
     let python = iqrl_actor::env::venv_dir().join("bin/python");
     let join = |v: &[f32]| v.iter().map(f32::to_string).collect::<Vec<_>>().join(",");
     let seeds_arg = seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(",");
     let plain_args = [
-        task.domain.clone(),
+        first,
         task.task.clone(),
         seeds_arg,
         a.action_repeat.to_string(),
@@ -135,7 +144,7 @@ fn pattern(t: usize, k: usize, low: &[f32], high: &[f32], out: &mut Vec<f32>) {
     }
 }
 
-/// N batch steps through [`VecEnv`], resets included (the episode end is timed too).
+/// N batch steps through [`VecEnv`], resets included (the episode ends are timed too).
 fn actor_round(env: &mut VecEnv, steps: usize) -> anyhow::Result<Round> {
     let (k, low, high) =
         (env.num_envs(), env.spec().action_low.clone(), env.spec().action_high.clone());
@@ -147,8 +156,9 @@ fn actor_round(env: &mut VecEnv, steps: usize) -> anyhow::Result<Round> {
         pattern(t, k, &low, &high, &mut act);
         let b = env.step(&act)?;
         checksum += b.reward.iter().map(|&r| f64::from(r)).sum::<f64>();
-        if (0..k).any(|i| b.done(i)) {
-            env.reset()?;
+        let ended: Vec<usize> = (0..k).filter(|&i| b.done(i)).collect();
+        if !ended.is_empty() {
+            env.reset_some(&ended)?;
         }
     }
     let secs = start.elapsed().as_secs_f64();

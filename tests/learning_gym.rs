@@ -1,0 +1,104 @@
+//! Learning on a Gymnasium task whose episodes end in failure: `gym:InvertedPendulum-v5`
+//! (reward 1 a step until the pole falls, which terminates the episode; a time limit of
+//! 1000 steps), in the synchronous mode (`iqrl train`) and the distributed one (`iqrl
+//! local`, one actor with two environments, whose episodes end at different steps), the
+//! real binaries as child processes with small networks on the CPU.
+//!
+//! What a pass says: the terminal transitions reach the targets without a bootstrap
+//! (a critic that bootstrapped through the fall would value falling like balancing),
+//! and every episode of the two environments runs to its own end. The untrained policy
+//! drops the pole within a few steps (returns about 5 to 10); the assertion asks for a
+//! mean deterministic eval return of [`LEARNED`] at some evaluation of the run. These
+//! are regression tests of one seed each, not statements about the method's average.
+
+use std::path::Path;
+use std::process::Command;
+
+const TASK: &str = "gym:InvertedPendulum-v5";
+/// Eval return (of at most 1000) a learnt policy reaches.
+const LEARNED: f64 = 500.0;
+
+const SMALL: &[&str] = &[
+    "encoder.latent_dim=32",
+    "encoder.mlp_dims=[128]",
+    "encoder.dynamics_mlp_dims=[128,128]",
+    "td3.mlp_dims=[128,128]",
+    "td3.batch_size=128",
+    "train.random_episodes=20",
+    "train.eval_every_episodes=10",
+    "train.eval_episodes=5",
+    "explore.decay_episodes=30",
+    "train.checkpoint_every_episodes=0",
+    "system.device=\"cpu\"",
+    "system.torch_threads=1",
+];
+
+/// `eval.csv` rows as (env_step, return_mean, updates).
+fn eval_rows(run: &Path) -> Vec<(f64, f64, f64)> {
+    let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let at = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (s, r, u) = (at("env_step"), at("return_mean"), at("updates"));
+    lines
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            (v[s], v[r], v[u])
+        })
+        .collect()
+}
+
+fn assert_learns(rows: &[(f64, f64, f64)], what: &str) {
+    let first = rows.first().unwrap().1;
+    let best = rows.iter().map(|r| r.1).fold(f64::MIN, f64::max);
+    assert!(first < 100.0, "{what}: the first evaluation already balances: {rows:?}");
+    assert!(best >= LEARNED, "{what}: eval returns never reached {LEARNED}: {rows:?}");
+}
+
+#[test]
+fn sync_trainer_learns_inverted_pendulum_with_terminations() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("sync");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    c.args(["train", "--task", TASK, "--seed", "1", "--env-steps", "12000"]);
+    c.arg("--run-dir").arg(&run);
+    for s in SMALL {
+        c.args(["--set", s]);
+    }
+    let out = c.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows = eval_rows(&run);
+    assert_learns(&rows, "iqrl train");
+    // Gymnasium presets: no action repeat.
+    let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(cfg.contains("action_repeat = 1"), "{cfg}");
+}
+
+#[test]
+fn local_run_learns_inverted_pendulum_with_two_envs_ending_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("local");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    c.args(["local", "--task", TASK, "--actors", "1", "--envs", "2", "--env-steps", "12000"]);
+    c.arg("--run-dir").arg(&run).args(["--progress-every", "30"]);
+    for s in SMALL {
+        c.args(["--set", s]);
+    }
+    let out = c.output().unwrap();
+    let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
+    assert!(out.status.success(), "{}\n{log}", String::from_utf8_lossy(&out.stdout));
+    let rows = eval_rows(&run);
+    assert!(rows.len() >= 2, "{rows:?}");
+    assert_learns(&rows, "iqrl local");
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("status.json")).unwrap()).unwrap();
+    // Every transition the actor sent was stored: none fell between a reset of one env
+    // and the other's episode going on.
+    assert_eq!(status["state"]["dropped_transitions"], 0, "{status}");
+    assert!(status["state"]["episodes"].as_u64().unwrap() > 40, "{status}");
+}
