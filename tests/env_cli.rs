@@ -29,7 +29,10 @@ fn tasks_json_lists_every_dm_control_task_with_its_specs() {
     let (rows, gym): (Vec<_>, Vec<_>) = all.into_iter().partition(|r| r["suite"] == "dm_control");
     assert_eq!(gym.len(), iqrl_common::gym_table::GYM_TASKS.len());
     let hopper = gym.iter().find(|r| r["name"] == "gym:Hopper-v5").unwrap();
-    assert_eq!((&hopper["obs_dim"], &hopper["action_dim"], &hopper["suite"]), (&11.into(), &3.into(), &"gym".into()));
+    assert_eq!(
+        (&hopper["obs_dim"], &hopper["action_dim"], &hopper["suite"]),
+        (&11.into(), &3.into(), &"gym".into())
+    );
     // The oracle: dm_control's own specs, read by the venv's Python directly.
     let code = r#"
 import json
@@ -99,7 +102,10 @@ fn probe_prints_a_custom_envs_config_section() {
     let out = iqrl(&["tasks", "--probe", &tiny("make_slider")], &[]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("obs 3 action 1") && text.contains("position [2], velocity [1]"), "{text}");
+    assert!(
+        text.contains("obs 3 action 1") && text.contains("position [2], velocity [1]"),
+        "{text}"
+    );
     let section = &text[text.find("[custom_env]").expect("the section")..];
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("c.toml");
@@ -150,7 +156,11 @@ fn gym_and_custom_tasks_train_evaluate_and_render() {
         assert!(out.status.success(), "{task}: {}", String::from_utf8_lossy(&out.stderr));
         assert!(stdout.contains("over 2 episodes") && stdout.contains("wrote"), "{stdout}");
         let bytes = std::fs::read(&gif).unwrap();
-        assert!(bytes.starts_with(b"GIF89a") && bytes.len() > 1000, "{task}: {} bytes", bytes.len());
+        assert!(
+            bytes.starts_with(b"GIF89a") && bytes.len() > 1000,
+            "{task}: {} bytes",
+            bytes.len()
+        );
     }
 }
 
@@ -158,7 +168,8 @@ fn gym_and_custom_tasks_train_evaluate_and_render() {
 fn bench_env_on_gym_and_custom_tasks_steps_the_same_episodes_as_plain_python() {
     for task in ["gym:Hopper-v5".to_string(), tiny("make_slider")] {
         let args = ["bench", "env", "--task", &task, "--envs", "2", "--steps", "200"];
-        let out = iqrl(&[&args[..], &["--rounds", "1", "--action-repeat", "1", "--json"]].concat(), &[]);
+        let out =
+            iqrl(&[&args[..], &["--rounds", "1", "--action-repeat", "1", "--json"]].concat(), &[]);
         assert!(out.status.success(), "{task}: {}", String::from_utf8_lossy(&out.stderr));
         let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         // 200 steps of the action pattern span several episodes that end apart.

@@ -78,7 +78,8 @@ pub fn describe(tasks: &[&str], action_repeat: u32) -> Result<Vec<TaskSpec>> {
     for t in &resolved {
         let spec_of = |py: Python<'_>, helper: &Bound<'_, pyo3::types::PyModule>| {
             // dm_control: (domain, task); the others: (kind, id or factory).
-            let first = if t.source == Source::DmControl { t.domain.as_str() } else { helper_kind(t) };
+            let first =
+                if t.source == Source::DmControl { t.domain.as_str() } else { helper_kind(t) };
             let d = helper
                 .getattr("spec")
                 .and_then(|f| f.call1((first, t.task.as_str())))

@@ -209,8 +209,7 @@ fn custom_env_parity_with_plain_python_terminating_and_truncated() {
     // Dict observations (flattened in the space's order), a random start from the env's
     // own np_random, termination when the cart leaves the rail, truncation at 40 steps.
     let seeds = [11, 12, 13];
-    let (t, u) =
-        parity(&tiny("make_slider"), ("py", "tiny_env:make_slider"), &seeds, 1, 200);
+    let (t, u) = parity(&tiny("make_slider"), ("py", "tiny_env:make_slider"), &seeds, 1, 200);
     assert!(t >= 1 && u >= 1, "terminated {t}, truncated {u}: both kinds of end are covered");
     let spec = VecEnv::with_seeds("py:tiny_env:make_slider", &[1], 2);
     // The module form needs the module on the path: here it is not.

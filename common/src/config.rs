@@ -737,9 +737,8 @@ impl Config {
     /// bounds per action dimension, low below high.
     fn validate_custom_env(&self, custom: bool) -> Result<()> {
         let c = &self.custom_env;
-        let bad = |key: &str, why: String| {
-            Err(CommonError::Config(format!("`custom_env.{key}`: {why}")))
-        };
+        let bad =
+            |key: &str, why: String| Err(CommonError::Config(format!("`custom_env.{key}`: {why}")));
         if c == &CustomEnvConfig::default() {
             return Ok(());
         }

@@ -243,12 +243,8 @@ mod tests {
         // end, and the policy never sees a parked env's reward.
         let spec = TaskSpec::of("cartpole-balance", 2).unwrap();
         let od = spec.obs_dim;
-        let mut env = Counter {
-            spec,
-            t: vec![0; 3],
-            len: vec![5, 2, 3],
-            terminal: vec![false, true, true],
-        };
+        let mut env =
+            Counter { spec, t: vec![0; 3], len: vec![5, 2, 3], terminal: vec![false, true, true] };
         let mut seen = Vec::new();
         let returns = run_episodes(
             &mut env,

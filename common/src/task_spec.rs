@@ -201,7 +201,10 @@ mod tests {
         let mut cfg = Config::default();
         cfg.train.task = "py:my_envs:make".into();
         let e = TaskSpec::of_config(&cfg).unwrap_err().to_string();
-        assert!(e.contains("[custom_env]") && e.contains("iqrl tasks --probe py:my_envs:make"), "{e}");
+        assert!(
+            e.contains("[custom_env]") && e.contains("iqrl tasks --probe py:my_envs:make"),
+            "{e}"
+        );
         cfg.custom_env.obs_dim = 5;
         cfg.custom_env.action_low = vec![-2.0, -1.0];
         cfg.custom_env.action_high = vec![2.0, 0.5];

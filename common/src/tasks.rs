@@ -144,7 +144,14 @@ fn make(domain: &str, task: &str) -> Task {
         Tier::Medium
     };
     let in_paper = PAPER_TASKS.contains(&name.as_str());
-    Task { name, source: Source::DmControl, domain: domain.into(), task: task.into(), tier, in_paper }
+    Task {
+        name,
+        source: Source::DmControl,
+        domain: domain.into(),
+        task: task.into(),
+        tier,
+        in_paper,
+    }
 }
 
 fn make_gym(e: &GymEntry) -> Task {
@@ -339,7 +346,10 @@ mod tests {
     #[test]
     fn gym_tasks_resolve_case_insensitively_with_our_presets() {
         let h = find(" gym:hopper-V5").unwrap();
-        assert_eq!((h.name.as_str(), h.source, h.task.as_str()), ("gym:Hopper-v5", Source::Gym, "Hopper-v5"));
+        assert_eq!(
+            (h.name.as_str(), h.source, h.task.as_str()),
+            ("gym:Hopper-v5", Source::Gym, "Hopper-v5")
+        );
         assert!(!h.in_paper);
         assert_eq!(all().iter().filter(|t| t.source == Source::Gym).count(), GYM_TASKS.len());
         let mut c = Config::default();

@@ -126,7 +126,10 @@ fn probe(task: &str, json: bool) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&s)?);
         return Ok(());
     }
-    println!("{}: obs {} action {} time limit {:?} env steps", s.task, s.obs_dim, s.action_dim, s.episode_env_steps);
+    println!(
+        "{}: obs {} action {} time limit {:?} env steps",
+        s.task, s.obs_dim, s.action_dim, s.episode_env_steps
+    );
     println!("action bounds: {:?} .. {:?}", s.action_low, s.action_high);
     let keys: Vec<String> = s.obs_keys.iter().map(|(k, sh)| format!("{k} {sh:?}")).collect();
     println!("observation (flattening order): {}", keys.join(", "));
