@@ -7,11 +7,13 @@
 //! - [`client`]: the gRPC client of the learner service (register, stream, weights) and
 //!   its one retry loop.
 //! - [`rollout`]: the actor process loop (train and eval roles).
+//! - [`metrics`]: what the actor's Prometheus endpoint reports.
 //! - [`error`][]: [`ActorError`].
 
 pub mod client;
 pub mod env;
 pub mod error;
+pub mod metrics;
 pub mod rollout;
 
 pub use error::{ActorError, Result};

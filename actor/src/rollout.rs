@@ -95,6 +95,9 @@ impl Policy {
             self.version_env_step = w.version_env_step;
             self.is_final = w.is_final;
             self.loaded += 1;
+            let m = link.metrics();
+            m.weights_version.store(w.version, Ordering::Relaxed);
+            m.weights_loaded.fetch_add(1, Ordering::Relaxed);
             tracing::debug!(version = w.version, "weights loaded");
         }
         Ok(self.version)
@@ -194,7 +197,9 @@ pub fn train(
             s.truncated.push(b.truncated[i]);
         }
         in_chunk += 1;
-        env_steps += (k as u64) * spec.action_repeat as u64;
+        let stepped = (k as u64) * spec.action_repeat as u64;
+        env_steps += stepped;
+        link.metrics().env_steps.fetch_add(stepped, Ordering::Relaxed);
         let ended = (0..k).any(|i| b.done(i));
         if ended || in_chunk >= opts.chunk_steps {
             let segments = std::mem::replace(&mut segs, empty_segments(k));
@@ -210,6 +215,7 @@ pub fn train(
             // All K episodes run the same 1000 env steps, so they end together; an env
             // that had not ended is cut here (the learner keeps its steps, see service).
             sum.episodes += k as u64;
+            link.metrics().episodes.fetch_add(k as u64, Ordering::Relaxed);
             obs = env.reset()?;
             for (i, s) in segs.iter_mut().enumerate() {
                 s.reset_obs = obs[i * od..(i + 1) * od].to_vec();
@@ -285,6 +291,9 @@ pub fn eval(
             ..Default::default()
         })?;
         sum.episodes += 1;
+        let m = link.metrics();
+        m.evaluations.fetch_add(1, Ordering::Relaxed);
+        m.episodes.fetch_add(want as u64, Ordering::Relaxed);
         sum.last_version = policy.version;
         if sum.first_version == 0 {
             sum.first_version = policy.version;

@@ -23,6 +23,9 @@ pub enum CommonError {
     /// A run directory is missing, incomplete or already used; the message says which.
     #[error("run directory: {0}")]
     RunDir(String),
+    /// The metrics endpoint could not start.
+    #[error("metrics: {0}")]
+    Metrics(String),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

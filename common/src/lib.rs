@@ -10,6 +10,7 @@
 //! - [`nets`]: the networks (MLP blocks, encoder, dynamics, actor, critics) with stable
 //!   parameter names.
 //! - [`weights`]: the safetensors codec that moves weights between processes by name.
+//! - [`prom`]: Prometheus metrics: the text format and the bounded `/metrics` endpoint.
 //! - [`proto`]: the generated gRPC types of `proto/iqrl/v1/*.proto`.
 //! - [`rundir`]: the layout of a run directory.
 //! - [`error`]: the crate's error type, [`CommonError`].
@@ -19,6 +20,7 @@ pub mod env;
 pub mod error;
 pub mod fsq;
 pub mod nets;
+pub mod prom;
 pub mod proto;
 pub mod rundir;
 pub mod task_spec;

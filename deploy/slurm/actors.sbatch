@@ -14,6 +14,7 @@ set -euo pipefail
 die() { echo "actors.sbatch: error: $*" >&2; exit 2; }
 home="${IQRL_HOME:-$SLURM_SUBMIT_DIR}"
 export NO_COLOR=1                # logs go to files: no terminal colours
+unset IQRL_METRICS_LISTEN        # tasks sharing a node would collide on one address
 export IQRL_BIN="${IQRL_BIN:-$home/target/release/iqrl}"
 [[ -x "$IQRL_BIN" ]] || die "$IQRL_BIN is not an executable iqrl binary: set IQRL_HOME or IQRL_BIN"
 run_dir="${IQRL_RUN_DIR:?actors.sbatch: set IQRL_RUN_DIR to the directory of the running run}"

@@ -32,6 +32,9 @@
 #   IQRL_PORT      learner port (default: any free one, as bound by the learner)
 #   IQRL_LEARNER_HOST  name the actors use for the learner node (default: its hostname)
 #   IQRL_TLS_CERT, IQRL_TLS_KEY, IQRL_TLS_CA   TLS for the gRPC link, when set
+#   IQRL_METRICS_PORT  serve the learner's Prometheus metrics on this port of its node
+#                  (default: off); the target is written for Prometheus' file-based
+#                  discovery to RUN_DIR/deploy/prometheus-targets.json while it runs
 #
 #SBATCH --job-name=iqrl
 #SBATCH --requeue
@@ -47,6 +50,9 @@ die() { log "error: $*"; exit 2; }
 
 home="${IQRL_HOME:-$SLURM_SUBMIT_DIR}"
 export NO_COLOR=1                # logs go to files: no terminal colours
+# Only the learner serves metrics here (IQRL_METRICS_PORT): actors sharing a node would
+# collide on one address.
+unset IQRL_METRICS_LISTEN
 export IQRL_BIN="${IQRL_BIN:-$home/target/release/iqrl}"
 [[ -x "$IQRL_BIN" ]] || die "$IQRL_BIN is not an executable iqrl binary: build it on shared storage (scripts/iqrl --help builds it) or set IQRL_BIN"
 bindir="$home/deploy/bin"
@@ -91,9 +97,11 @@ log "job $SLURM_JOB_ID (restart $restarts) run dir $run_dir learner on $host"
 learner_cpus="${SLURM_CPUS_PER_TASK_HET_GROUP_0:-1}"
 actor_cpus="${SLURM_CPUS_PER_TASK_HET_GROUP_1:-1}"
 tag="$SLURM_JOB_ID.$restarts"
-rm -f "$share/learner.pid" "$share/learner.addr"
+rm -f "$share/learner.pid" "$share/learner.addr" "$share/prometheus-targets.json"
+metrics_listen=""
+[[ -n "${IQRL_METRICS_PORT:-}" ]] && metrics_listen="0.0.0.0:$IQRL_METRICS_PORT"
 IQRL_LISTEN="0.0.0.0:${IQRL_PORT:-0}" IQRL_ADDR_FILE="$share/learner.addr" \
-  IQRL_PID_FILE="$share/learner.pid" \
+  IQRL_PID_FILE="$share/learner.pid" IQRL_METRICS_LISTEN="$metrics_listen" \
   srun --het-group=0 --ntasks=1 --cpus-per-task="$learner_cpus" --overlap \
   --output="$run_dir/logs/learner-$tag.log" "$bindir/learner-start" &
 learner=$!
@@ -108,6 +116,14 @@ done
 port="$(sed 's/.*://' "$share/learner.addr")"
 url="$scheme://$host:$port"
 echo "$url" >"$share/learner.url.tmp" && mv "$share/learner.url.tmp" "$share/learner.url"
+if [[ -n "$metrics_listen" ]]; then
+  # A file_sd_configs target: point Prometheus at RUN_DIR/deploy/prometheus-targets.json
+  # (or a glob over the runs) and it finds the learner wherever the job landed.
+  printf '[{"targets": ["%s:%s"], "labels": {"job": "iqrl-learner", "slurm_job_id": "%s", "run": "%s"}}]\n' \
+    "$host" "$IQRL_METRICS_PORT" "$SLURM_JOB_ID" "$(basename "$run_dir")" >"$share/prometheus-targets.json.tmp"
+  mv "$share/prometheus-targets.json.tmp" "$share/prometheus-targets.json"
+  log "learner metrics at http://$host:$IQRL_METRICS_PORT/metrics"
+fi
 log "learner listening at $url; starting the eval actor and ${SLURM_NTASKS_HET_GROUP_1:-?} train actors"
 
 IQRL_LEARNER="$url" IQRL_ROLE=eval IQRL_ENVS="${IQRL_EVAL_ENVS:-}" \
@@ -138,7 +154,7 @@ while true; do
   wait "$learner" && rc=0 || rc=$?
   kill -0 "$learner" 2>/dev/null || break   # >128 from a trapped signal: keep waiting
 done
-rm -f "$share/learner.url" "$share/learner.pid" "$share/learner.addr"
+rm -f "$share/learner.url" "$share/learner.pid" "$share/learner.addr" "$share/prometheus-targets.json"
 # Actors stop by themselves when the learner reports the budget spent; give them a
 # moment, then end their steps.
 log "learner exited with status $rc; stopping the actors"

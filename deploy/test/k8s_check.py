@@ -1,11 +1,12 @@
 """Checks the Kubernetes manifests of deploy/k8s/base against the Kubernetes schemas
 (kubernetes-validate, strict: unknown fields are errors) and against each other.
 
-    python deploy/test/k8s_check.py BUILT.yaml BASE_DIR
+    python deploy/test/k8s_check.py BUILT.yaml BASE_DIR [PODMONITOR.yaml]
 
 BUILT.yaml is the kustomize output of BASE_DIR (`kubectl kustomize`), or "-" when no
 kustomize is at hand: then the base's files are checked one by one and the cross-checks
-run on them (names not yet suffixed by the generators).
+run on them (names not yet suffixed by the generators). PODMONITOR.yaml (the Prometheus
+Operator's, deploy/k8s/monitoring) is checked against the pods it must select.
 Exits non-zero with a message naming the resource and the problem.
 """
 
@@ -108,6 +109,22 @@ def cross_check(docs, built):
             if v.get("secret", {}).get("secretName", "").startswith("iqrl-tls") and items != ["ca.pem"]:
                 fail(f"{dep['metadata']['name']} must mount only ca.pem of the TLS Secret")
 
+    # Prometheus: every pod asks to be scraped on the port its container serves metrics
+    # on (IQRL_METRICS_LISTEN), named `metrics`.
+    for w in (learner, actors, one(docs, "Deployment", "iqrl-evaluator")):
+        name, tmpl = w["metadata"]["name"], w["spec"]["template"]
+        ann = tmpl["metadata"].get("annotations", {})
+        (ct,) = tmpl["spec"]["containers"]
+        listen = env_of(ct).get("IQRL_METRICS_LISTEN") or ""
+        if ann.get("prometheus.io/scrape") != "true" or ann.get("prometheus.io/path") != "/metrics":
+            fail(f"{name}'s pods must carry prometheus.io/scrape: \"true\" and prometheus.io/path: /metrics")
+        if ":" not in listen:
+            fail(f"{name} must serve metrics (IQRL_METRICS_LISTEN=0.0.0.0:PORT)")
+        port = int(listen.rsplit(":", 1)[1])
+        named = {p["name"]: p["containerPort"] for p in ct.get("ports", [])}
+        if ann.get("prometheus.io/port") != str(port) or named.get("metrics") != port:
+            fail(f"{name}: prometheus.io/port, the container port `metrics` and IQRL_METRICS_LISTEN disagree")
+
     # Every Secret and ConfigMap a pod uses exists (after kustomize: with its hash suffix).
     if built:
         names = {(d["kind"], d["metadata"]["name"]) for d in objs}
@@ -134,6 +151,22 @@ def cross_check(docs, built):
     print("k8s_check: learner, Service, actors and evaluator fit together")
 
 
+def check_pod_monitor(path, docs):
+    (pm,) = [d for _, d in load_all([path])]
+    if pm.get("apiVersion") != "monitoring.coreos.com/v1" or pm.get("kind") != "PodMonitor":
+        fail(f"{path} must be a monitoring.coreos.com/v1 PodMonitor")
+    if pm["metadata"].get("namespace") != "iqrl":
+        fail(f"{path} must be in namespace iqrl")
+    (expr,) = pm["spec"]["selector"]["matchExpressions"]
+    for kind, name in (("StatefulSet", "iqrl-learner"), ("Deployment", "iqrl-actor"), ("Deployment", "iqrl-evaluator")):
+        labels = one(docs, kind, name)["spec"]["template"]["metadata"]["labels"]
+        if expr["operator"] != "In" or labels.get(expr["key"]) not in expr["values"]:
+            fail(f"{path} does not select the pods of {name}")
+    if [e.get("port") for e in pm["spec"]["podMetricsEndpoints"]] != ["metrics"]:
+        fail(f"{path} must scrape the port named metrics")
+    print(f"k8s_check: {path} selects the learner, actor and evaluator pods on their metrics port")
+
+
 def main():
     built, base = sys.argv[1], pathlib.Path(sys.argv[2])
     files = sorted(p for p in base.glob("*.yaml") if p.name != "kustomization.yaml")
@@ -143,11 +176,14 @@ def main():
         fail(f"kustomization.yaml resources {sorted(listed)} differ from the files {[p.name for p in files]}")
     validate(load_all(files))
     if built == "-":
-        cross_check(load_all(files), built=False)
+        docs = load_all(files)
+        cross_check(docs, built=False)
     else:
         docs = load_all([built])
         validate(docs)
         cross_check(docs, built=True)
+    if len(sys.argv) > 3:
+        check_pod_monitor(sys.argv[3], docs)
 
 
 if __name__ == "__main__":

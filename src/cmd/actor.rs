@@ -12,6 +12,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use iqrl_actor::client::{ClientOptions, Link};
 use iqrl_actor::rollout::{self, RolloutOptions};
+use iqrl_common::prom::MetricsServer;
 use iqrl_common::proto::{RegisterRequest, Role as ProtoRole, PROTOCOL_VERSION};
 
 /// What the actor does.
@@ -56,6 +57,10 @@ pub struct ActorArgs {
     /// Stop after this many env steps of this actor (0: until the learner is done).
     #[arg(long, default_value_t = 0)]
     pub max_env_steps: u64,
+    /// Serve Prometheus metrics (`GET /metrics`, plain HTTP) on this address, e.g.
+    /// `0.0.0.0:9465`; off unless given. README.md, "Metrics", lists them.
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_listen: Option<std::net::SocketAddr>,
     /// Give up when the learner cannot be reached for this many seconds.
     #[arg(long, default_value_t = 120)]
     pub give_up_after: u64,
@@ -75,6 +80,8 @@ pub struct ActorArgs {
 pub fn run(a: ActorArgs) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     super::local::watch_signals(stop.clone());
+    // Bound first, so that a taken port fails before anything else happens.
+    let metrics_listener = super::learner::bind_metrics(a.metrics_listen)?;
     let opts = ClientOptions {
         url: a.learner.clone(),
         token: super::learner::read_token(a.token_file.as_deref())?,
@@ -122,6 +129,19 @@ pub fn run(a: ActorArgs) -> anyhow::Result<()> {
     let (chunk_steps, window) =
         (a.chunk_steps.unwrap_or(d.chunk_steps), a.window.unwrap_or(d.window));
     link.set_window(window);
+    let role = match a.role {
+        Role::Train => "train",
+        Role::Eval => "eval",
+    };
+    // Serves until this function returns (dropped).
+    let _metrics = match metrics_listener {
+        Some(l) => {
+            let m = MetricsServer::start(l, link.metrics_render(role), Default::default())?;
+            tracing::info!(addr = %m.local_addr(), "serving Prometheus metrics on /metrics");
+            Some(m)
+        }
+        None => None,
+    };
     tracing::info!(actor = reply.actor_id, role = ?a.role, envs = num_envs, chunk_steps, window, "registered");
     let summary = match a.role {
         Role::Train => {

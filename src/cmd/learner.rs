@@ -53,6 +53,10 @@ pub struct LearnerArgs {
     /// learner serves TLS.
     #[arg(long, value_name = "ADDR")]
     pub health_listen: Option<SocketAddr>,
+    /// Serve Prometheus metrics (`GET /metrics`, plain HTTP, no token) on this address,
+    /// e.g. `0.0.0.0:9464`; off unless given. README.md, "Metrics", lists them.
+    #[arg(long, value_name = "ADDR", value_parser = boxed_addr)]
+    pub metrics_listen: Option<Box<SocketAddr>>,
     /// Serve a --token-file without TLS on a non-loopback address: anyone on the network
     /// path can then read the token and the actors' secrets (only for a network you
     /// trust).
@@ -104,6 +108,8 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
          loopback, or pass --allow-plaintext-token on a network you trust",
         a.listen
     );
+    // Bound first, so that a taken port fails before anything else happens.
+    let metrics = bind_metrics(a.metrics_listen.as_deref().copied())?;
     let flags = a.distributed_overrides();
     let (cfg, run, resumed) = match &a.resume {
         Some(dir) => {
@@ -143,7 +149,8 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
         publish_every_updates = d.publish_every_updates, tolerance_steps = d.tolerance_steps,
         wait_final_eval = d.wait_final_eval, "learner starting"
     );
-    let settings = Settings::from_config(&cfg, spec, Some(run), security);
+    let mut settings = Settings::from_config(&cfg, spec, Some(run), security);
+    settings.metrics = metrics.map(std::sync::Arc::new);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async {
         let listener = tokio::net::TcpListener::bind(a.listen)
@@ -197,6 +204,20 @@ async fn signalled() {
         _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: checkpointing and stopping"),
         _ = term => tracing::info!("SIGTERM: checkpointing and stopping"),
     }
+}
+
+/// An address, boxed: the command's flags stay small beside the other subcommands'.
+fn boxed_addr(s: &str) -> Result<Box<SocketAddr>, String> {
+    s.parse().map(Box::new).map_err(|e| format!("{e}; give HOST:PORT, e.g. 0.0.0.0:9464"))
+}
+
+/// The metrics endpoint's listener, when `--metrics-listen` asks for one.
+pub fn bind_metrics(addr: Option<SocketAddr>) -> anyhow::Result<Option<std::net::TcpListener>> {
+    let Some(addr) = addr else { return Ok(None) };
+    let l = std::net::TcpListener::bind(addr).with_context(|| {
+        format!("binding the metrics address {addr} (--metrics-listen): is the port taken?")
+    })?;
+    Ok(Some(l))
 }
 
 fn read(p: &std::path::Path) -> anyhow::Result<Vec<u8>> {

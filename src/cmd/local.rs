@@ -64,6 +64,10 @@ pub struct LocalArgs {
     /// Override one key (repeatable), passed to the learner.
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     pub set: Vec<String>,
+    /// Give the learner a Prometheus metrics endpoint on this address (its
+    /// `--metrics-listen`).
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_listen: Option<std::net::SocketAddr>,
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 10)]
     pub progress_every: u64,
@@ -105,6 +109,10 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     }
     if let Some(c) = &a.config {
         learner_cmd.arg("--config").arg(c);
+    }
+    if let Some(m) = a.metrics_listen {
+        learner_cmd.args(["--metrics-listen", &m.to_string()]);
+        println!("learner metrics: http://{m}/metrics");
     }
     for s in &sets {
         learner_cmd.args(["--set", s]);

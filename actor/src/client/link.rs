@@ -14,6 +14,7 @@ use tonic::Status;
 use super::retry::{is_permanent, retry, status_text, Backoff};
 use super::{connect, Client, ClientOptions};
 use crate::error::{ActorError, Result};
+use crate::metrics::{ActorMetrics, LinkView};
 
 /// The newest weights the link has received.
 #[derive(Debug, Clone)]
@@ -49,6 +50,8 @@ struct Shared {
     reconnects: std::sync::atomic::AtomicU64,
     /// Chunks that may wait unacknowledged (starts as `opts.window`).
     window: AtomicUsize,
+    /// What the metrics endpoint reports beyond the outbox.
+    metrics: Arc<ActorMetrics>,
 }
 
 /// A live connection to the learner; see the module doc.
@@ -87,6 +90,7 @@ impl Link {
             failure: Mutex::new(None),
             stop: AtomicBool::new(false),
             reconnects: Default::default(),
+            metrics: Default::default(),
         });
         let (client, reply) = rt.block_on(register_with_retry(&shared))?;
         {
@@ -110,14 +114,24 @@ impl Link {
     /// window is full. Returns the sequence number given.
     pub fn push(&self, mut chunk: TransitionChunk) -> Result<u64> {
         let mut ob = self.shared.outbox.lock().expect("not poisoned");
-        while ob.pending.len() >= self.shared.window.load(Ordering::Relaxed).max(1) {
-            self.check()?;
-            if self.counters().done || self.shared.opts.interrupt.load(Ordering::SeqCst) {
-                return Ok(ob.next_seq);
+        let waited = Instant::now();
+        let blocked = |m: &ActorMetrics| {
+            let ns = waited.elapsed().as_nanos() as u64;
+            m.blocked_nanos.fetch_add(ns, Ordering::Relaxed);
+        };
+        if ob.pending.len() >= self.shared.window.load(Ordering::Relaxed).max(1) {
+            while ob.pending.len() >= self.shared.window.load(Ordering::Relaxed).max(1) {
+                self.check()?;
+                if self.counters().done || self.shared.opts.interrupt.load(Ordering::SeqCst) {
+                    blocked(&self.shared.metrics);
+                    return Ok(ob.next_seq);
+                }
+                ob = self.shared.room.wait_timeout(ob, Duration::from_millis(200)).expect("ok").0;
             }
-            ob = self.shared.room.wait_timeout(ob, Duration::from_millis(200)).expect("ok").0;
+            blocked(&self.shared.metrics);
         }
         self.check()?;
+        self.shared.metrics.chunks_queued.fetch_add(1, Ordering::Relaxed);
         chunk.seq = ob.next_seq;
         (chunk.actor_id, chunk.actor_secret) = self.shared.identity();
         ob.next_seq += 1;
@@ -190,6 +204,36 @@ impl Link {
     /// Ingest sessions opened after the first.
     pub fn reconnects(&self) -> u64 {
         self.shared.reconnects.load(Ordering::Relaxed)
+    }
+
+    /// The counters the rollout adds to for the metrics endpoint.
+    pub fn metrics(&self) -> &ActorMetrics {
+        &self.shared.metrics
+    }
+
+    /// Renders this actor's metrics at each call (for the metrics endpoint, which may
+    /// outlive nothing but the process: it holds the link's shared state only).
+    pub fn metrics_render(&self, role: &'static str) -> iqrl_common::prom::http::Render {
+        let shared = self.shared.clone();
+        std::sync::Arc::new(move || {
+            let (acked_chunks, acked_transitions, pending) = {
+                let ob = shared.outbox.lock().expect("not poisoned");
+                (ob.acked_chunks, ob.acked_transitions, ob.pending.len() as u64)
+            };
+            let received_version =
+                shared.weights.lock().expect("not poisoned").as_ref().map_or(0, |w| w.version);
+            let view = LinkView {
+                role,
+                actor_id: shared.identity().0,
+                acked_chunks,
+                acked_transitions,
+                pending,
+                reconnects: shared.reconnects.load(Ordering::Relaxed),
+                received_version,
+                counters: *shared.counters.lock().expect("not poisoned"),
+            };
+            crate::metrics::render(&shared.metrics, &view)
+        })
     }
 
     /// Sends an evaluation report (retrying on transport errors, re-registering before
@@ -292,7 +336,11 @@ async fn ingest_loop(shared: Arc<Shared>, first: Client) {
             shared.reconnects.fetch_add(1, Ordering::Relaxed);
         }
         first_session = false;
-        match session(&shared, &mut c).await {
+        let ended = session(&shared, &mut c).await;
+        if let Err(s) = &ended {
+            shared.metrics.ingest_errors.add(s.code());
+        }
+        match ended {
             Ok(()) => return,
             Err(s) if is_permanent(&s) => return fail(&shared, status_text(&s)),
             Err(s) => {
@@ -341,6 +389,7 @@ async fn session(shared: &Arc<Shared>, client: &mut Client) -> std::result::Resu
                     if tx.send(c).await.is_err() {
                         return;
                     }
+                    s.metrics.chunks_sent.fetch_add(1, Ordering::Relaxed);
                 }
                 None => {
                     if next.is_none() {
@@ -424,6 +473,7 @@ async fn weights_loop(shared: Arc<Shared>, first: Client) {
             return;
         }
         if let Err(s) = &r {
+            shared.metrics.weights_errors.add(s.code());
             if is_permanent(s) {
                 return fail(&shared, status_text(s));
             }
@@ -431,7 +481,10 @@ async fn weights_loop(shared: Arc<Shared>, first: Client) {
         tokio::time::sleep(backoff.delay()).await;
         // Reconnect through registration so a restarted learner knows the id.
         match register_with_retry(&shared).await {
-            Ok((c, _)) => client = c,
+            Ok((c, _)) => {
+                client = c;
+                shared.metrics.weights_reconnects.fetch_add(1, Ordering::Relaxed);
+            }
             Err(e) => return fail(&shared, e.to_string()),
         }
     }

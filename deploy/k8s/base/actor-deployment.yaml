@@ -14,6 +14,10 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: iqrl-actor
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9465"
+        prometheus.io/path: /metrics
     spec:
       securityContext:
         runAsNonRoot: true
@@ -36,6 +40,12 @@ spec:
             # The CA that signed the learner's certificate (for the name iqrl-learner).
             - name: IQRL_TLS_CA
               value: /etc/iqrl/tls/ca.pem
+            # Prometheus metrics, plain HTTP.
+            - name: IQRL_METRICS_LISTEN
+              value: 0.0.0.0:9465
+          ports:
+            - name: metrics
+              containerPort: 9465
           resources:
             requests:
               cpu: "4"

@@ -15,6 +15,12 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: iqrl-learner
+      # Prometheus' Kubernetes pod discovery scrapes what these name (the usual relabel
+      # rules); with the Prometheus Operator, deploy/k8s/monitoring/podmonitor.yaml.
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
+        prometheus.io/path: /metrics
     spec:
       # Change the GPU model here (GPU feature discovery's label), e.g.
       # NVIDIA-A100-SXM4-40GB, NVIDIA-H100-80GB-HBM3.
@@ -55,11 +61,16 @@ spec:
             # service alone, in plain text, on its own port.
             - name: IQRL_HEALTH_LISTEN
               value: 0.0.0.0:50052
+            # Prometheus metrics, plain HTTP (no token: they hold counts, no secrets).
+            - name: IQRL_METRICS_LISTEN
+              value: 0.0.0.0:9464
           ports:
             - name: grpc
               containerPort: 50051
             - name: health
               containerPort: 50052
+            - name: metrics
+              containerPort: 9464
           # Ready = grpc.health.v1 answers SERVING for the learner's service (asked in
           # plaintext and without the token: the kubelet can send neither).
           readinessProbe:

@@ -20,6 +20,7 @@ use iqrl_common::TaskSpec;
 
 use super::health::Heartbeat;
 use super::identity::ActorKeys;
+use super::prometheus::Observed;
 use super::state::{Command, Published};
 use super::validate::{self, Limits};
 
@@ -48,6 +49,8 @@ pub struct Guards {
     pub closing: watch::Receiver<bool>,
     /// Counts open ingest streams (for health's "every train actor gone").
     pub beat: Arc<Heartbeat>,
+    /// What the metrics endpoint reports: acks, refusals, latencies, subscriptions.
+    pub observed: Arc<Observed>,
 }
 
 impl LearnerService {
@@ -167,11 +170,15 @@ impl Learner for LearnerService {
                     Err(e) => {
                         // A message over the size limit, or the client went away: tell
                         // it why (when it still listens).
+                        if e.code() == tonic::Code::OutOfRange {
+                            this.guards.observed.refused(&e);
+                        }
                         tracing::debug!(error = %e, "ingest stream ended");
                         let _ = tx.send(Err(e)).await;
                         break;
                     }
                 };
+                let (arrived, acted_with) = (std::time::Instant::now(), chunk.weights_version);
                 let answer = match this.check_chunk(&chunk) {
                     Err(s) => Err(s),
                     Ok(()) => match this.ask(|reply| Command::Insert { chunk, reply }).await {
@@ -181,14 +188,21 @@ impl Learner for LearnerService {
                 };
                 match answer {
                     Ok(Some((acked_seq, counters))) => {
+                        let newest = this.published.borrow().version;
+                        let lag = (acted_with > 0).then(|| newest.saturating_sub(acted_with));
+                        this.guards.observed.acked(arrived.elapsed(), lag);
                         let ack = Ack { acked_seq, counters: Some(counters) };
                         if tx.send(Ok(ack)).await.is_err() {
                             break;
                         }
                     }
                     // The budget is spent: the chunk is not stored and not acknowledged.
-                    Ok(None) => break,
+                    Ok(None) => {
+                        this.guards.observed.refused_budget_spent();
+                        break;
+                    }
                     Err(s) => {
+                        this.guards.observed.refused(&s);
                         tracing::warn!(code = ?s.code(), message = s.message(), "chunk refused");
                         let _ = tx.send(Err(s)).await;
                         break;
@@ -209,7 +223,9 @@ impl Learner for LearnerService {
         self.guards.keys.check_any("Weights", req.actor_id, &req.actor_secret)?;
         let mut rx = self.published.clone();
         let mut closing = self.guards.closing.clone();
+        let observed = self.guards.observed.clone();
         let stream = async_stream_from(move |tx| async move {
+            let _open = observed.weights_stream_opened();
             let mut sent_version = 0;
             loop {
                 let update = {

@@ -92,6 +92,11 @@ impl Heartbeat {
         self.start.elapsed().saturating_sub(Duration::from_millis(last))
     }
 
+    /// Ingest streams of train actors open now.
+    pub fn train_streams(&self) -> u64 {
+        self.train_streams.load(Ordering::SeqCst)
+    }
+
     /// `(stalls, stalled now, every train actor gone)`, for `status.json`.
     pub fn report(&self) -> (u64, bool, bool) {
         (

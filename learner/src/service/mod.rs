@@ -11,6 +11,8 @@
 //! - [`journal`]: the ingest journal that makes acknowledgements durable.
 //! - [`health`]: the learner thread's heartbeat behind the health status.
 //! - [`connections`]: the bound on open client connections.
+//! - [`prometheus`]: the metrics the `/metrics` endpoint serves (when
+//!   [`Settings::metrics`] gives it a listener).
 //! - [`validate`]: what is refused, with which status, naming which field, and the
 //!   size limits.
 //! - [`backend`]: the [`learner_loop::Backend`]s: the real agent and replay buffer, and
@@ -27,6 +29,7 @@ pub mod health;
 pub mod identity;
 pub mod journal;
 pub mod learner_loop;
+pub mod prometheus;
 pub mod state;
 pub mod validate;
 
@@ -74,6 +77,8 @@ pub struct Settings {
     pub shutdown_grace: Duration,
     /// When health turns NOT_SERVING, and when the learner says its actors are gone.
     pub watch: health::Watch,
+    /// Serve the Prometheus metrics ([`prometheus`]) on this listener, plain HTTP.
+    pub metrics: Option<Arc<std::net::TcpListener>>,
 }
 
 impl Settings {
@@ -118,6 +123,7 @@ impl Settings {
             journal_dir: run.as_ref().filter(|_| d.durable_acks).map(RunDir::checkpoints_dir),
             max_actors: d.max_actors,
             heartbeat: Default::default(),
+            observed: Default::default(),
         };
         Self {
             spec,
@@ -132,6 +138,7 @@ impl Settings {
                 actors_gone_after: (d.actors_gone_after > 0)
                     .then(|| Duration::from_secs(d.actors_gone_after)),
             },
+            metrics: None,
         }
     }
 }
@@ -160,8 +167,15 @@ pub async fn run<B: Backend>(
         limits,
         shutdown_grace,
         watch: watch_limits,
+        metrics,
     } = settings;
     let beat = learner_loop.heartbeat.clone();
+    let observed = learner_loop.observed.clone();
+    // Stops when this function returns (dropped).
+    let _metrics = match metrics {
+        Some(l) => Some(serve_metrics(&l, observed.clone(), beat.clone())?),
+        None => None,
+    };
     let logger = run.as_ref().map(RunLogger::new).transpose()?.map(Arc::new);
     let reported_version = Arc::new(AtomicU64::new(0));
     let eval_sink: grpc::EvalSink = {
@@ -196,7 +210,7 @@ pub async fn run<B: Backend>(
             the_loop.run(cmd_rx)
         })
         .map_err(|e| LearnerError::Service(format!("starting the learner thread: {e}")))?;
-    let guards = Guards { keys, limits, closing: closing.clone(), beat: beat.clone() };
+    let guards = Guards { keys, limits, closing: closing.clone(), beat: beat.clone(), observed };
     let service = LearnerService::new(cmd_tx.clone(), pub_rx.clone(), spec, eval_sink, guards);
     let stop = async move {
         tokio::select! {
@@ -246,6 +260,21 @@ pub async fn run<B: Backend>(
         "learner stopped"
     );
     Ok(state)
+}
+
+/// Starts the metrics endpoint on (a clone of) `listener`.
+fn serve_metrics(
+    listener: &std::net::TcpListener,
+    observed: Arc<prometheus::Observed>,
+    beat: Arc<health::Heartbeat>,
+) -> Result<iqrl_common::prom::MetricsServer> {
+    let l = listener
+        .try_clone()
+        .map_err(|e| LearnerError::Service(format!("the metrics listener: {e}")))?;
+    let render = Arc::new(move || prometheus::render(&observed, &beat));
+    let server = iqrl_common::prom::MetricsServer::start(l, render, Default::default())?;
+    tracing::info!(addr = %server.local_addr(), "serving Prometheus metrics on /metrics");
+    Ok(server)
 }
 
 /// Resolves once the final weights are published and then, within `wait_final_eval`,

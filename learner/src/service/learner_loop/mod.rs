@@ -91,6 +91,8 @@ pub struct LoopSettings {
     pub journal_dir: Option<std::path::PathBuf>,
     /// Beaten at every turn of the loop (health reads it).
     pub heartbeat: std::sync::Arc<super::health::Heartbeat>,
+    /// Where the loop's counters go for the metrics endpoint, with checkpoint times.
+    pub observed: std::sync::Arc<super::prometheus::Observed>,
 }
 
 /// Called with `(env_step, stats)` every `log_every_updates` updates.
@@ -404,6 +406,7 @@ impl<B: Backend> LearnerLoop<B> {
     }
 
     fn checkpoint(&mut self) -> crate::Result<()> {
+        let started = Instant::now();
         // Everything journalled so far is in this checkpoint: the next epoch starts.
         self.st.journal_epoch += 1;
         self.st.open_streams = self.open.iter().filter(|e| *e.1).map(|e| *e.0).collect();
@@ -414,9 +417,12 @@ impl<B: Backend> LearnerLoop<B> {
             j.rotate(self.st.journal_epoch)?;
         }
         self.cadence.mark(self.st.episodes);
+        let took = started.elapsed();
+        self.s.observed.checkpoint_took(took);
         tracing::info!(
             episodes = self.st.episodes,
             env_steps = self.st.env_steps,
+            took_s = took.as_secs_f64(),
             "checkpoint written"
         );
         Ok(())
@@ -430,8 +436,18 @@ impl<B: Backend> LearnerLoop<B> {
 
     fn write_status(&mut self) {
         self.last_status = Instant::now();
-        let Some(path) = &self.s.status_path else { return };
         let c = self.counters();
+        // The metrics endpoint reads the same counters as this file, taken together.
+        let replay = self.backend.replay();
+        let (replay_len, replay_capacity) = (replay.len() as u64, replay.capacity() as u64);
+        self.s.observed.publish(super::prometheus::Snapshot {
+            state: self.st.clone(),
+            counters: c,
+            replay_len,
+            replay_capacity,
+            env_step_budget: self.s.env_step_budget,
+        });
+        let Some(path) = &self.s.status_path else { return };
         let mut state = serde_json::to_value(&self.st).expect("service state serialises");
         // The key proves actor identities; status.json is for anyone who reads the run.
         state.as_object_mut().map(|o| o.remove("actor_key"));
