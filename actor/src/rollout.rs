@@ -97,6 +97,9 @@ impl Policy {
             self.version_env_step = w.version_env_step;
             self.is_final = w.is_final;
             self.loaded += 1;
+            let m = link.metrics();
+            m.weights_version.store(w.version, Ordering::Relaxed);
+            m.weights_loaded.fetch_add(1, Ordering::Relaxed);
             tracing::debug!(version = w.version, "weights loaded");
         }
         Ok(self.version)
@@ -199,7 +202,9 @@ pub fn train(
             s.truncated.push(b.truncated[i]);
         }
         in_chunk += 1;
-        env_steps += (k as u64) * spec.action_repeat as u64;
+        let stepped = (k as u64) * spec.action_repeat as u64;
+        env_steps += stepped;
+        link.metrics().env_steps.fetch_add(stepped, Ordering::Relaxed);
         let ended: Vec<usize> = (0..k).filter(|&i| b.done(i)).collect();
         if !ended.is_empty() || in_chunk >= opts.chunk_steps {
             let segments = std::mem::replace(&mut segs, empty_segments(k));
@@ -216,6 +221,7 @@ pub fn train(
             // Only the ended envs start again; the others' episodes go on (dm_control's
             // all end on the same step, so there it is all K).
             sum.episodes += ended.len() as u64;
+            link.metrics().episodes.fetch_add(ended.len() as u64, Ordering::Relaxed);
             let first = env.reset_some(&ended)?;
             for (j, &i) in ended.iter().enumerate() {
                 let row = &first[j * od..(j + 1) * od];
@@ -291,6 +297,9 @@ pub fn eval(
             ..Default::default()
         })?;
         sum.episodes += 1;
+        let m = link.metrics();
+        m.evaluations.fetch_add(1, Ordering::Relaxed);
+        m.episodes.fetch_add(want as u64, Ordering::Relaxed);
         sum.last_version = policy.version;
         if sum.first_version == 0 {
             sum.first_version = policy.version;

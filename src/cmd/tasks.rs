@@ -104,6 +104,7 @@ fn custom_env_of(s: &TaskSpec) -> CustomEnvConfig {
 
 /// The config with `[custom_env]` filled from one environment of its task, when the task
 /// is custom and the section is empty (without Python: as it is).
+#[cfg_attr(not(feature = "python"), allow(unused_mut))]
 pub fn fill_custom_env(mut cfg: Config) -> anyhow::Result<Config> {
     let t = iqrl_common::tasks::find(&cfg.train.task)?;
     if t.source != Source::Python || cfg.custom_env.obs_dim > 0 {
