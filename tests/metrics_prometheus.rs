@@ -322,7 +322,9 @@ fn prometheus_scrapes_the_learner_and_an_actor() {
     let (code, _) = get(&learner_m, "/metrics");
     assert_eq!(code, 200, "served again once the held connections timed out");
     drop(held);
-    let u = prom.value(&l("iqrl_updates_total")).unwrap();
+    // Scrapes that failed while the endpoint was held marked the series stale: wait for
+    // a fresh one, then for the count to move on.
+    let u = prom.wait(&l("iqrl_updates_total"), "scrapes resuming", |_| true);
     prom.wait(&l("iqrl_updates_total"), "scrapes going on", |v| v > u);
 
     // Actor and learner stop cleanly with their endpoints.
