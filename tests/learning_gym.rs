@@ -14,16 +14,14 @@
 use std::path::Path;
 use std::process::Command;
 
+mod run_support;
+use run_support::*;
+
 const TASK: &str = "gym:InvertedPendulum-v5";
 /// Eval return (of at most 1000) a learnt policy reaches.
 const LEARNED: f64 = 500.0;
 
 const SMALL: &[&str] = &[
-    "encoder.latent_dim=32",
-    "encoder.mlp_dims=[128]",
-    "encoder.dynamics_mlp_dims=[128,128]",
-    "td3.mlp_dims=[128,128]",
-    "td3.batch_size=128",
     "train.random_episodes=20",
     "train.eval_every_episodes=10",
     "train.eval_episodes=5",
@@ -62,9 +60,7 @@ fn sync_trainer_learns_inverted_pendulum_with_terminations() {
     let mut c = Command::new(env!("CARGO_BIN_EXE_iqrl"));
     c.args(["train", "--task", TASK, "--seed", "1", "--env-steps", "12000"]);
     c.arg("--run-dir").arg(&run);
-    for s in SMALL {
-        c.args(["--set", s]);
-    }
+    set_all(&mut c, SMALL_AGENT, SMALL);
     let out = c.output().unwrap();
     assert!(
         out.status.success(),
@@ -86,9 +82,7 @@ fn local_run_learns_inverted_pendulum_with_two_envs_ending_apart() {
     let mut c = Command::new(env!("CARGO_BIN_EXE_iqrl"));
     c.args(["local", "--task", TASK, "--actors", "1", "--envs", "2", "--env-steps", "12000"]);
     c.arg("--run-dir").arg(&run).args(["--progress-every", "30"]);
-    for s in SMALL {
-        c.args(["--set", s]);
-    }
+    set_all(&mut c, SMALL_AGENT, SMALL);
     let out = c.output().unwrap();
     let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
     assert!(out.status.success(), "{}\n{log}", String::from_utf8_lossy(&out.stdout));

@@ -19,15 +19,13 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod run_support;
+use run_support::*;
+
 /// Eval return the learning test asks for (see the module docs).
 const LEARN_THRESHOLD: f64 = 500.0;
 
 const SMALL: &[&str] = &[
-    "encoder.latent_dim=32",
-    "encoder.mlp_dims=[128]",
-    "encoder.dynamics_mlp_dims=[128,128]",
-    "td3.mlp_dims=[128,128]",
-    "td3.batch_size=128",
     "train.random_episodes=2",
     "train.eval_every_episodes=2",
     "train.eval_episodes=5",
@@ -38,11 +36,6 @@ const SMALL: &[&str] = &[
 ];
 
 const TINY: &[&str] = &[
-    "encoder.latent_dim=16",
-    "encoder.mlp_dims=[32]",
-    "encoder.dynamics_mlp_dims=[32]",
-    "td3.mlp_dims=[32,32]",
-    "td3.batch_size=32",
     "train.random_episodes=1",
     "train.eval_every_episodes=1",
     "train.eval_episodes=2",
@@ -51,15 +44,14 @@ const TINY: &[&str] = &[
     "system.torch_threads=1",
 ];
 
-fn train(dir: &Path, steps: u64, sets: &[&str], extra: &[&str]) -> Vec<Vec<(String, f64)>> {
+fn train(dir: &Path, steps: u64, agent: (&[&str], &[&str]), extra: &[&str]) -> Vec<Vec<(String, f64)>> {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
     cmd.args(["train", "--task", "cartpole-balance", "--seed", "3", "--env-steps"])
         .arg(steps.to_string())
         .arg("--run-dir")
         .arg(dir);
-    for s in sets.iter().chain(extra) {
-        cmd.args(["--set", s]);
-    }
+    let (sizes, sets) = agent;
+    set_all(&mut cmd, sizes, &[sets, extra].concat());
     let out = cmd.output().expect("iqrl runs");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
@@ -96,7 +88,7 @@ fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
 #[test]
 fn seed_3_trajectory_of_the_sync_trainer_learns_cartpole_balance() {
     let (_t, dir) = tmp("learn");
-    let rows = train(&dir, 16_000, SMALL, &[]);
+    let rows = train(&dir, 16_000, (SMALL_AGENT, SMALL), &[]);
     let last = rows.last().unwrap();
     assert_eq!(col(last, "env_step"), 16_000.0);
     let best_late = rows
@@ -120,8 +112,8 @@ fn seed_3_trajectory_of_the_sync_trainer_learns_cartpole_balance() {
 fn same_seed_same_eval_csv_and_no_quantisation_reports_rank() {
     let (_a, d1) = tmp("a");
     let (_b, d2) = tmp("b");
-    train(&d1, 3_000, TINY, &[]);
-    train(&d2, 3_000, TINY, &[]);
+    train(&d1, 3_000, (TINY_AGENT, TINY), &[]);
+    train(&d2, 3_000, (TINY_AGENT, TINY), &[]);
     let (x, y) =
         (std::fs::read(d1.join("eval.csv")).unwrap(), std::fs::read(d2.join("eval.csv")).unwrap());
     assert!(x == y, "eval.csv differs between two runs of seed 3");
@@ -136,7 +128,7 @@ fn same_seed_same_eval_csv_and_no_quantisation_reports_rank() {
     assert_ranks_ordered(&rows[0]);
 
     let (_c, d3) = tmp("noquant");
-    let rows = train(&d3, 3_000, TINY, &["encoder.quantize=false"]);
+    let rows = train(&d3, 3_000, (TINY_AGENT, TINY), &["encoder.quantize=false"]);
     for r in &rows {
         // Without FSQ the latent has d = 16 entries, as in the authors' ablation.
         assert!(col(r, "rank_1e-3") >= 1.0 && col(r, "rank_full") == 16.0, "{r:?}");

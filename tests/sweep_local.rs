@@ -9,12 +9,10 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod run_support;
+use run_support::*;
+
 const SETS: &[&str] = &[
-    "encoder.latent_dim=16",
-    "encoder.mlp_dims=[32]",
-    "encoder.dynamics_mlp_dims=[32]",
-    "td3.mlp_dims=[32,32]",
-    "td3.batch_size=32",
     "train.random_episodes=1",
     "train.eval_every_episodes=1",
     "train.eval_episodes=1",
@@ -30,9 +28,7 @@ fn sweep(dir: &Path, env_steps: u64) -> Command {
     cmd.args(["--task", "cartpole-balance,cartpole-swingup", "--seeds", "1,2"]);
     cmd.args(["--grid", "td3.n_step=1,3", "--parallel", "2", "--progress-every", "5"]);
     cmd.args(["--env-steps", &env_steps.to_string()]);
-    for s in SETS {
-        cmd.args(["--set", s]);
-    }
+    set_all(&mut cmd, TINY_AGENT, SETS);
     cmd
 }
 
@@ -55,16 +51,6 @@ fn run_dirs(root: &Path) -> Vec<std::path::PathBuf> {
     }
     out.sort();
     out
-}
-
-/// `env_step` of each whole row of a CSV file.
-fn row_steps(csv: &Path) -> Vec<u64> {
-    let text = std::fs::read_to_string(csv).unwrap_or_default();
-    text.split_inclusive('\n')
-        .skip(1)
-        .filter(|l| l.ends_with('\n'))
-        .filter_map(|l| l.split(',').next()?.parse().ok())
-        .collect()
 }
 
 #[test]

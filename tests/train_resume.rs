@@ -16,14 +16,12 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod run_support;
+use run_support::*;
+
 const ENV_STEPS: u64 = 8000;
 
 const SETS: &[&str] = &[
-    "encoder.latent_dim=16",
-    "encoder.mlp_dims=[32]",
-    "encoder.dynamics_mlp_dims=[32]",
-    "td3.mlp_dims=[32,32]",
-    "td3.batch_size=32",
     "td3.n_step=3",
     "train.random_episodes=1",
     "train.eval_every_episodes=1",
@@ -42,9 +40,7 @@ fn train_cmd(dir: &Path) -> Command {
         .arg(ENV_STEPS.to_string())
         .arg("--run-dir")
         .arg(dir);
-    for s in SETS {
-        cmd.args(["--set", s]);
-    }
+    set_all(&mut cmd, TINY_AGENT, SETS);
     cmd
 }
 
@@ -74,24 +70,6 @@ fn run_err(mut cmd: Command) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-/// `env_step` of the checkpoint `latest` names, once it is readable.
-fn latest_env_step(ckpts: &Path) -> Option<u64> {
-    let name = std::fs::read_to_string(ckpts.join("latest")).ok()?;
-    let text = std::fs::read_to_string(ckpts.join(name.trim()).join("state.json")).ok()?;
-    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    v["extra"]["env_step"].as_u64()
-}
-
-/// `env_step` of each whole row of a CSV file.
-fn row_steps(csv: &Path) -> Vec<u64> {
-    let text = std::fs::read_to_string(csv).unwrap_or_default();
-    text.split_inclusive('\n')
-        .skip(1)
-        .filter(|l| l.ends_with('\n'))
-        .filter_map(|l| l.split(',').next()?.parse().ok())
-        .collect()
-}
-
 /// `train.csv` without its `wall_s` column.
 fn without_wall_time(csv: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(csv).unwrap();
@@ -118,7 +96,7 @@ fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
     let ckpts = b.join("checkpoints");
     let deadline = Instant::now() + Duration::from_secs(600);
     let killed_at = loop {
-        if let Some(step) = latest_env_step(&ckpts) {
+        if let Some(step) = latest_checkpoint_step(&ckpts) {
             if row_steps(&b.join("eval.csv")).iter().any(|&s| s > step) {
                 child.kill().unwrap();
                 break step;
@@ -129,7 +107,7 @@ fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
         std::thread::sleep(Duration::from_millis(5));
     };
     assert!(!child.wait().unwrap().success(), "B was killed, not finished");
-    let step = latest_env_step(&ckpts).unwrap();
+    let step = latest_checkpoint_step(&ckpts).unwrap();
     assert!(step < ENV_STEPS, "killed before the end (checkpoint at {killed_at}, latest {step})");
     let past = row_steps(&b.join("eval.csv")).into_iter().filter(|&s| s > step).count();
     eprintln!("killed with the latest checkpoint at env_step {step}, {past} eval rows after it");

@@ -27,12 +27,10 @@ use std::time::{Duration, Instant};
 use iqrl_learner::metrics::{tag_for, LogKind};
 use serde_json::Value;
 
+mod run_support;
+use run_support::*;
+
 const SETS: &[&str] = &[
-    "encoder.latent_dim=16",
-    "encoder.mlp_dims=[32]",
-    "encoder.dynamics_mlp_dims=[32]",
-    "td3.mlp_dims=[32,32]",
-    "td3.batch_size=32",
     "td3.n_step=3",
     "train.random_episodes=1",
     "train.eval_every_episodes=1",
@@ -76,9 +74,7 @@ fn train_cmd(dir: &Path, env_steps: u64, home: &Path) -> Command {
         .arg(env_steps.to_string())
         .arg("--run-dir")
         .arg(dir);
-    for s in SETS {
-        cmd.args(["--set", s]);
-    }
+    set_all(&mut cmd, TINY_AGENT, SETS);
     isolate(&mut cmd, home);
     cmd
 }
@@ -230,23 +226,6 @@ fn a_run_its_config_and_its_video_land_in_one_offline_wandb_run() {
     assert_steps_unique(&runs);
 }
 
-/// `env_step` of the checkpoint `latest` names, once it is readable.
-fn latest_env_step(ckpts: &Path) -> Option<u64> {
-    let name = std::fs::read_to_string(ckpts.join("latest")).ok()?;
-    let text = std::fs::read_to_string(ckpts.join(name.trim()).join("state.json")).ok()?;
-    let v: Value = serde_json::from_str(&text).ok()?;
-    v["extra"]["env_step"].as_u64()
-}
-
-fn eval_steps(csv_path: &Path) -> Vec<u64> {
-    let text = std::fs::read_to_string(csv_path).unwrap_or_default();
-    text.split_inclusive('\n')
-        .skip(1)
-        .filter(|l| l.ends_with('\n'))
-        .filter_map(|l| l.split(',').next()?.parse().ok())
-        .collect()
-}
-
 #[test]
 fn a_killed_and_resumed_run_continues_its_wandb_run_without_repeating_a_row() {
     let tmp = tempfile::tempdir().unwrap();
@@ -258,8 +237,8 @@ fn a_killed_and_resumed_run_continues_its_wandb_run_without_repeating_a_row() {
         .expect("iqrl starts");
     let deadline = Instant::now() + Duration::from_secs(600);
     let checkpoint = loop {
-        if let Some(step) = latest_env_step(&dir.join("checkpoints")) {
-            if eval_steps(&dir.join("eval.csv")).iter().any(|&s| s > step) {
+        if let Some(step) = latest_checkpoint_step(&dir.join("checkpoints")) {
+            if row_steps(&dir.join("eval.csv")).iter().any(|&s| s > step) {
                 child.kill().unwrap();
                 break step;
             }
@@ -312,8 +291,9 @@ fn iqrl_local_logs_through_its_learner() {
     for s in ["train.eval_every_episodes=2", "train.checkpoint_every_episodes=1"] {
         cmd.args(["--set", s]);
     }
-    for s in SETS
+    for s in TINY_AGENT
         .iter()
+        .chain(SETS)
         .filter(|s| !s.starts_with("train.checkpoint") && !s.starts_with("train.eval_every"))
     {
         cmd.args(["--set", s]);

@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use clap::Args;
 use plotters::prelude::*;
 
@@ -37,15 +37,7 @@ pub struct PlotArgs {
 
 /// Runs the command.
 pub fn run(a: PlotArgs) -> anyhow::Result<()> {
-    let runs = data::find_runs(&a.runs)?
-        .iter()
-        .map(|d| data::Run::load(d).with_context(|| format!("loading run {}", d.display())))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let groups = data::group(runs);
-    let refs = match &a.reference {
-        Some(p) => data::read_references(p)?,
-        None => Vec::new(),
-    };
+    let (groups, refs) = data::load_groups(&a.runs, a.reference.as_deref())?;
     let mut tasks: Vec<&str> = groups.iter().map(|g| g.task.as_str()).collect();
     tasks.dedup();
     let height = a.height.unwrap_or(420 * tasks.len() as u32);

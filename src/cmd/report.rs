@@ -36,16 +36,7 @@ pub struct ReportArgs {
 
 /// Runs the command.
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
-    let dirs = data::find_runs(&a.runs)?;
-    let runs = dirs
-        .iter()
-        .map(|d| data::Run::load(d).with_context(|| format!("loading run {}", d.display())))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let groups = data::group(runs);
-    let refs = match &a.reference {
-        Some(p) => data::read_references(p)?,
-        None => Vec::new(),
-    };
+    let (groups, refs) = data::load_groups(&a.runs, a.reference.as_deref())?;
     let at = if a.at.is_empty() { default_steps(&groups)? } else { a.at.clone() };
     if at.contains(&0) {
         bail!("--at 0: env steps to report must be positive");
@@ -118,7 +109,7 @@ fn cell(curves: &[&[(f64, f64)]], x: f64) -> String {
 
 /// 20000 -> `20k`, 1500 -> `1500`.
 fn steps_label(x: u64) -> String {
-    if x >= 1000 && x % 1000 == 0 {
+    if x >= 1000 && x.is_multiple_of(1000) {
         format!("{}k", x / 1000)
     } else {
         x.to_string()

@@ -217,6 +217,24 @@ pub struct Group {
     pub runs: Vec<Run>,
 }
 
+/// The runs under `paths` (see [`find_runs`]), loaded and grouped (see [`group`]), and
+/// the reference curves of `reference` when one is named: what `iqrl plot` and `iqrl
+/// report` both start from.
+pub fn load_groups(
+    paths: &[std::path::PathBuf],
+    reference: Option<&Path>,
+) -> anyhow::Result<(Vec<Group>, Vec<Reference>)> {
+    let runs = find_runs(paths)?
+        .iter()
+        .map(|d| Run::load(d).with_context(|| format!("loading run {}", d.display())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let refs = match reference {
+        Some(p) => read_references(p)?,
+        None => Vec::new(),
+    };
+    Ok((group(runs), refs))
+}
+
 /// Groups runs by task, then by settings; labels name the settings that differ.
 pub fn group(runs: Vec<Run>) -> Vec<Group> {
     let mut by_task: BTreeMap<String, Vec<Run>> = BTreeMap::new();

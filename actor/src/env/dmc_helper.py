@@ -16,6 +16,7 @@ import json
 import numpy as np
 from absl import logging as absl_logging
 from dm_control import suite
+from iqrl_batch_buffers import LockstepBuffers
 
 # MuJoCo's model-compiler deprecation notices (cheetah: settotalmass) are noise here.
 absl_logging.set_verbosity(absl_logging.ERROR)
@@ -58,22 +59,15 @@ def specs(names):
     return [spec(d, t) for d, t in names]
 
 
-class Batch:
+class Batch(LockstepBuffers):
     """K environments of one task, stepped in lockstep."""
 
     def __init__(self, domain, task, seeds, action_repeat):
         self.envs = [_load(domain, task, s) for s in seeds]
         self.repeat = int(action_repeat)
-        k = len(self.envs)
         layout = _obs_layout(self.envs[0])
-        self.obs_dim = int(sum(int(np.prod(s)) for _, s in layout))
+        self._init_buffers(len(self.envs), int(sum(int(np.prod(s)) for _, s in layout)))
         self.action_dim = int(self.envs[0].action_spec().shape[0])
-        # One buffer: K*obs_dim observations, then K rewards, K terminated, K truncated.
-        self.out = np.zeros(k * self.obs_dim + 3 * k, dtype=np.float32)
-        self.obs = self.out[: k * self.obs_dim].reshape(k, self.obs_dim)
-        tail = self.out[k * self.obs_dim :]
-        self.reward, self.terminated, self.truncated = tail[:k], tail[k : 2 * k], tail[2 * k :]
-        self.ended = [True] * k
         self.spec = _spec_of(self.envs[0], domain, task)
 
     def _flatten(self, i, observation):
@@ -83,22 +77,8 @@ class Batch:
             raise ValueError(f"observation of env {i} has {n} values, spec says {self.obs_dim}")
         np.concatenate(parts, out=self.obs[i], casting="same_kind")
 
-    def _reset(self, i):
-        self._flatten(i, self.envs[i].reset().observation)
-        self.ended[i] = False
-        self.reward[i] = self.terminated[i] = self.truncated[i] = 0.0
-
-    def reset(self):
-        """Resets all K envs; returns the float32 buffer (only the obs part is meaningful)."""
-        for i in range(len(self.envs)):
-            self._reset(i)
-        return self.out
-
-    def reset_some(self, which):
-        """Resets the envs `which`; the others keep their rows."""
-        for i in which:
-            self._reset(int(i))
-        return self.out
+    def _first_observation(self, i):
+        return self.envs[i].reset().observation
 
     def step(self, action_bytes):
         """Steps every env whose episode goes on `repeat` times (fewer at its end)."""

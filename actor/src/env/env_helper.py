@@ -35,6 +35,7 @@ import os
 import sys
 
 import numpy as np
+from iqrl_batch_buffers import LockstepBuffers
 
 
 class EnvSpecError(ValueError):
@@ -341,23 +342,16 @@ def spec(kind, name):
             close()
 
 
-class Batch:
+class Batch(LockstepBuffers):
     """K environments of one task, stepped in lockstep."""
 
     def __init__(self, kind, name, seeds, action_repeat):
         self.envs = [_open(kind, name, s) for s in seeds]
         self.repeat = int(action_repeat)
         self.spec = _spec_of(self.envs[0])
-        k = len(self.envs)
-        self.obs_dim = self.spec["obs_dim"]
+        self._init_buffers(len(self.envs), self.spec["obs_dim"])
         self.action_dim = self.spec["action_dim"]
         self.layout = self.envs[0].layout
-        # One buffer: K*obs_dim observations, then K rewards, K terminated, K truncated.
-        self.out = np.zeros(k * self.obs_dim + 3 * k, dtype=np.float32)
-        self.obs = self.out[: k * self.obs_dim].reshape(k, self.obs_dim)
-        tail = self.out[k * self.obs_dim :]
-        self.reward, self.terminated, self.truncated = tail[:k], tail[k : 2 * k], tail[2 * k :]
-        self.ended = [True] * k
 
     def _flatten(self, i, observation):
         parts = _flatten(observation, self.layout)
@@ -366,22 +360,8 @@ class Batch:
             raise ValueError(f"observation of env {i} has {n} values, its space says {self.obs_dim}")
         self.obs[i] = np.concatenate(parts)
 
-    def _reset(self, i):
-        self._flatten(i, self.envs[i].reset())
-        self.ended[i] = False
-        self.reward[i] = self.terminated[i] = self.truncated[i] = 0.0
-
-    def reset(self):
-        """Resets all K envs; returns the float32 buffer (only the obs part is meaningful)."""
-        for i in range(len(self.envs)):
-            self._reset(i)
-        return self.out
-
-    def reset_some(self, which):
-        """Resets the envs `which`; the others keep their rows."""
-        for i in which:
-            self._reset(int(i))
-        return self.out
+    def _first_observation(self, i):
+        return self.envs[i].reset()
 
     def step(self, action_bytes):
         """Steps every env whose episode goes on `repeat` times (fewer at its end)."""

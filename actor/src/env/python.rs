@@ -1,8 +1,8 @@
 //! The embedded CPython interpreter: finding the project's virtual environment,
 //! starting the interpreter once per process, importing the helper modules
 //! (`dmc_helper.py` with dm_control, `env_helper.py` for Gymnasium and custom
-//! environments, each on first use), and turning Python exceptions into
-//! [`ActorError`]s.
+//! environments, each on first use, both built on `batch_buffers.py`), and turning
+//! Python exceptions into [`ActorError`]s.
 //!
 //! The interpreter does not see the venv by itself (it is libpython inside a Rust
 //! binary, not `.venv/bin/python`), so start-up puts the venv's site-packages first on
@@ -25,6 +25,9 @@ const HELPER_SRC: &str = include_str!("dmc_helper.py");
 /// The same for Gymnasium and custom environments (imports gymnasium only when a `gym:`
 /// task is loaded).
 const ENV_HELPER_SRC: &str = include_str!("env_helper.py");
+/// The buffers and resets both helpers' `Batch` share (module `iqrl_batch_buffers`,
+/// imported at start-up so that either helper can import it).
+const BATCH_BUFFERS_SRC: &str = include_str!("batch_buffers.py");
 
 /// Start-up code: sys.path, MUJOCO_GL; run before dm_control is first imported.
 const BOOTSTRAP: &str = r#"
@@ -109,6 +112,16 @@ fn start() -> std::result::Result<String, String> {
             .getattr("iqrl_bootstrap")
             .and_then(|f| f.call1((venv.to_string_lossy().as_ref(), default_mujoco_gl())))
             .and_then(|v| v.extract())
+            .and_then(|gl: String| {
+                // Registered in sys.modules, where the helpers' `import` finds it.
+                PyModule::from_code(
+                    py,
+                    &cstring(BATCH_BUFFERS_SRC),
+                    c"batch_buffers.py",
+                    c"iqrl_batch_buffers",
+                )?;
+                Ok(gl)
+            })
             .map_err(|e| {
                 setup_error("cannot use the Python environment", &venv, &format_py_err(py, &e))
             })?;

@@ -1,0 +1,50 @@
+//! What the tests that train through the built `iqrl` binary share: the network sizes
+//! of a tiny and of a small agent, and readers of a run directory's files.
+#![allow(dead_code)]
+
+use std::path::Path;
+
+/// A tiny agent (seconds per thousand env steps on one core): for tests of what runs
+/// around the agent, not of learning.
+pub const TINY_AGENT: &[&str] = &[
+    "encoder.latent_dim=16",
+    "encoder.mlp_dims=[32]",
+    "encoder.dynamics_mlp_dims=[32]",
+    "td3.mlp_dims=[32,32]",
+    "td3.batch_size=32",
+];
+
+/// A small agent that learns cartpole-balance and InvertedPendulum within the learning
+/// tests' budgets on this CPU.
+pub const SMALL_AGENT: &[&str] = &[
+    "encoder.latent_dim=32",
+    "encoder.mlp_dims=[128]",
+    "encoder.dynamics_mlp_dims=[128,128]",
+    "td3.mlp_dims=[128,128]",
+    "td3.batch_size=128",
+];
+
+/// `--set` for each of `agent`, then each of `sets` (a later one wins).
+pub fn set_all(cmd: &mut std::process::Command, agent: &[&str], sets: &[&str]) {
+    for s in agent.iter().chain(sets) {
+        cmd.args(["--set", s]);
+    }
+}
+
+/// `env_step` of each whole row of a CSV file (a row still being written is left out).
+pub fn row_steps(csv: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(csv).unwrap_or_default();
+    text.split_inclusive('\n')
+        .skip(1)
+        .filter(|l| l.ends_with('\n'))
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .collect()
+}
+
+/// `env_step` of the checkpoint that `ckpts/latest` names, once it is readable.
+pub fn latest_checkpoint_step(ckpts: &Path) -> Option<u64> {
+    let name = std::fs::read_to_string(ckpts.join("latest")).ok()?;
+    let text = std::fs::read_to_string(ckpts.join(name.trim()).join("state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["extra"]["env_step"].as_u64()
+}
