@@ -44,7 +44,12 @@ const TINY: &[&str] = &[
     "system.torch_threads=1",
 ];
 
-fn train(dir: &Path, steps: u64, agent: (&[&str], &[&str]), extra: &[&str]) -> Vec<Vec<(String, f64)>> {
+fn train(
+    dir: &Path,
+    steps: u64,
+    agent: (&[&str], &[&str]),
+    extra: &[&str],
+) -> Vec<Vec<(String, f64)>> {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
     cmd.args(["train", "--task", "cartpole-balance", "--seed", "3", "--env-steps"])
         .arg(steps.to_string())

@@ -202,10 +202,11 @@ mod tests {
                 terminated: vec![false; k],
                 truncated: vec![false; k],
             };
-            for i in 0..k {
+            // One action value per env (the test's tasks have one action dimension).
+            for (i, &a) in actions.iter().take(k).enumerate() {
                 if self.t[i] < self.len[i] {
                     self.t[i] += 1;
-                    b.reward[i] = actions[i];
+                    b.reward[i] = a;
                     let end = self.t[i] == self.len[i];
                     b.terminated[i] = end && self.terminal[i];
                     b.truncated[i] = end && !self.terminal[i];
