@@ -157,3 +157,47 @@ fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() 
     assert!(!ok && text.contains("n_stepz"), "{text}");
     assert!(!fresh.join("runs").exists() && !fresh.join("sweep.toml").exists());
 }
+
+/// `--backend k8s` writes an indexed Job of one pod per run that the Kubernetes schemas
+/// accept (PyPI `kubernetes-validate`, strict, the version deploy/test/k8s_check.py
+/// checks the base against), and whose pods run `iqrl sweep --run-index` on the sweep
+/// directory; a copy with a field of the wrong type is rejected (the oracle can fail).
+#[test]
+fn k8s_backend_writes_an_indexed_job_the_kubernetes_schemas_accept() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("Grid Sweep");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["sweep", "--backend", "k8s", "--parallel", "3", "--dir"]).arg(&root);
+    cmd.args(["--task", "cartpole-balance,cartpole-swingup", "--seeds", "1,2,3"]);
+    cmd.args(["--grid", "td3.n_step=1,3", "--env-steps", "2000"]);
+    let (ok, text) = output(cmd);
+    assert!(ok, "{text}");
+    let job = root.join("k8s/job.yaml");
+    let check = r#"
+import sys, yaml, kubernetes_validate
+doc = yaml.safe_load(open(sys.argv[1]))
+kubernetes_validate.validate(doc, "1.33.0", strict=True)
+spec = doc["spec"]
+c = spec["template"]["spec"]["containers"][0]
+print(doc["kind"], spec["completionMode"], spec["completions"], spec["parallelism"])
+print(c["command"][-1])
+print(c["volumeMounts"][0]["mountPath"], c["volumeMounts"][0]["subPath"])
+"#;
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    let run = |file: &Path| Command::new(&python).args(["-c", check]).arg(file).output().unwrap();
+    let out = run(&job);
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<&str> = stdout.lines().collect();
+    // 2 tasks x 3 seeds x 2 settings.
+    assert_eq!(lines[0], "Job Indexed 12 3", "{stdout}");
+    assert!(lines[1].contains(&format!("iqrl sweep --dir \"{}\"", root.display())), "{stdout}");
+    assert!(lines[1].contains("--run-index \"$JOB_COMPLETION_INDEX\""), "{stdout}");
+    assert_eq!(lines[2], format!("{} grid-sweep", root.display()), "{stdout}");
+    let broken = tmp.path().join("broken.yaml");
+    let yaml = std::fs::read_to_string(&job).unwrap();
+    std::fs::write(&broken, yaml.replace("parallelism: 3", "parallelism: three")).unwrap();
+    let out = run(&broken);
+    assert!(!out.status.success(), "a Job with `parallelism: three` passed the schemas");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ValidationError"));
+}

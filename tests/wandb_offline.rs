@@ -330,3 +330,35 @@ fn without_python_or_the_wandb_package_wandb_is_refused_with_what_to_install() {
         assert!(!dir.exists(), "refused before the run directory is made");
     }
 }
+
+/// `iqrl sweep --wandb`: every run of the sweep is a W&B run of its own, its grid point in
+/// its config; the sweep keeps the choice (`sweep.toml`), so its cluster elements and
+/// later invocations log too.
+#[test]
+fn a_sweep_logs_each_of_its_runs_to_its_own_wandb_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("sweep");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["sweep", "--wandb", "--parallel", "2", "--dir"]).arg(&root);
+    cmd.args(["--task", "cartpole-balance", "--seeds", "1", "--grid", "td3.n_step=1,3"]);
+    cmd.args(["--env-steps", "2000"]);
+    for s in TINY_AGENT.iter().chain(SETS).filter(|s| !s.starts_with("td3.n_step")) {
+        cmd.args(["--set", s]);
+    }
+    isolate(&mut cmd, tmp.path());
+    let out = run_ok(cmd.env("WANDB_MODE", "offline"));
+    assert!(out.contains("2/2 runs complete"), "{out}");
+    let mut ids = Vec::new();
+    for n in [1, 3] {
+        let run = root.join(format!("runs/cartpole-balance/td3.n_step={n}/s1"));
+        let runs = offline_runs(&run.join("wandb"));
+        assert_eq!(runs.len(), 1, "{runs:?}");
+        assert_eq!(runs[0]["id"], wandb_state(&run)["id"]);
+        assert_eq!(runs[0]["config"]["td3"]["n_step"], n);
+        assert_logged_once(&runs, &run.join("eval.csv"), LogKind::Eval);
+        ids.push(runs[0]["id"].clone());
+    }
+    assert_ne!(ids[0], ids[1], "each run is a W&B run of its own");
+    let spec = std::fs::read_to_string(root.join("sweep.toml")).unwrap();
+    assert!(spec.contains("wandb = true"), "{spec}");
+}

@@ -7,14 +7,16 @@ helper (see actor/src/env/python.rs). A subclass has `self.envs`, calls
 after a reset) and `_flatten(i, observation)` (into row i of `self.obs`).
 """
 
-import numpy as np
-
 
 class LockstepBuffers:
     """K envs' outputs in one buffer: K*obs_dim observations, then K rewards, K terminated
     flags, K truncated flags (float32, so the Rust side copies it in one go)."""
 
     def _init_buffers(self, k, obs_dim):
+        # numpy is imported here, not at start-up, so that a venv without it (or without
+        # dm_control) fails at the helper's own import, whose error names what is missing.
+        import numpy as np
+
         self.obs_dim = obs_dim
         self.out = np.zeros(k * obs_dim + 3 * k, dtype=np.float32)
         self.obs = self.out[: k * obs_dim].reshape(k, obs_dim)

@@ -154,6 +154,9 @@ pub fn command(
         Stage::Resume => {
             println!("sweep: {} resumes from its latest checkpoint", run.name);
             cmd.arg("train").arg("--resume").arg(&run.dir).args(["--env-steps", &steps]);
+            if spec.wandb {
+                cmd.arg("--wandb");
+            }
             return Ok(Some(cmd));
         }
         Stage::Restart => {
@@ -199,6 +202,9 @@ pub fn command(
         .any(|s| s.starts_with("system.torch_threads"));
     if let (Some(t), false) = (threads, sets_threads) {
         cmd.args(["--set", &format!("system.torch_threads={t}")]);
+    }
+    if spec.wandb {
+        cmd.arg("--wandb");
     }
     cmd.arg("--run-dir").arg(&run.dir);
     Ok(Some(cmd))

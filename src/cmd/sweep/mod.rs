@@ -63,7 +63,8 @@ pub struct SweepArgs {
     #[arg(long, value_enum, default_value_t = Backend::Local)]
     backend: Backend,
     /// Extra `sbatch` flags for `--backend slurm` (e.g. "--partition=cpu --time=4:00:00").
-    #[arg(long, value_name = "FLAGS", default_value = "")]
+    /// The value is taken whole although it starts with `--` (quote it as one word).
+    #[arg(long, value_name = "FLAGS", default_value = "", allow_hyphen_values = true)]
     sbatch_flags: String,
     /// Container image of `--backend k8s` (one holding the iqrl binary and its Python).
     #[arg(long, value_name = "IMAGE", default_value = "iqrl-actor:latest")]
@@ -74,6 +75,10 @@ pub struct SweepArgs {
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 30)]
     progress_every: u64,
+    /// Log every run to Weights & Biases (`iqrl train --wandb`; README, "Weights &
+    /// Biases"); stored in the sweep, so cluster elements and later invocations do too.
+    #[arg(long)]
+    wandb: bool,
     /// Bring only the run with this index forward, in this process (what each element of
     /// a Slurm array or Kubernetes indexed Job runs).
     #[arg(long, value_name = "I")]
@@ -124,6 +129,10 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     if a.dry_run || todo.is_empty() {
         return Ok(());
     }
+    if spec.wandb && a.backend == Backend::Local {
+        // Here, before any run starts (a cluster node checks its own).
+        crate::wandb::check()?;
+    }
     match a.backend {
         Backend::Local => {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -161,6 +170,7 @@ fn spec_of(a: &SweepArgs, root: &std::path::Path) -> anyhow::Result<Spec> {
             if let Some(n) = a.env_steps {
                 s.env_steps = n;
             }
+            s.wandb |= a.wandb;
             s
         }
         (_, true) => {
@@ -176,7 +186,15 @@ fn spec_of(a: &SweepArgs, root: &std::path::Path) -> anyhow::Result<Spec> {
                 (None, Some(s)) => s.env_steps,
                 (None, None) => bail!("give the env-step budget of every run: --env-steps N"),
             };
-            Spec { tasks: a.task.clone(), seeds: a.seeds.clone(), env_steps, config, set: a.set.clone(), grid: a.grid.clone() }
+            Spec {
+                tasks: a.task.clone(),
+                seeds: a.seeds.clone(),
+                env_steps,
+                config,
+                set: a.set.clone(),
+                grid: a.grid.clone(),
+                wandb: a.wandb || stored.as_ref().is_some_and(|s| s.wandb),
+            }
         }
         (None, false) => bail!(
             "{} holds no sweep yet: give --task, --seeds, --env-steps (and --grid / --set) to start one",

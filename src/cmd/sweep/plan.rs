@@ -50,6 +50,10 @@ pub struct Spec {
     /// Grid axes; every combination is one variant.
     #[serde(default)]
     pub grid: Vec<Axis>,
+    /// Every run logs to Weights & Biases (`iqrl train --wandb`): a way of recording,
+    /// not of training, so a later invocation may turn it on (never off).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub wandb: bool,
 }
 
 /// One run of a sweep.
@@ -191,7 +195,8 @@ impl Spec {
 
     /// Whether `other` is the same sweep (all but the budget equal).
     pub fn same_sweep(&self, other: &Spec) -> bool {
-        Spec { env_steps: 0, ..self.clone() } == Spec { env_steps: 0, ..other.clone() }
+        let runs_of = |s: &Spec| Spec { env_steps: 0, wandb: false, ..s.clone() };
+        runs_of(self) == runs_of(other)
     }
 
     /// Reads `sweep.toml`.
@@ -310,6 +315,7 @@ mod tests {
             config: None,
             set: vec![],
             grid: vec![parse_axis("td3.n_step=1,3").unwrap(), a],
+            wandb: false,
         };
         assert_eq!(spec.points().len(), 4);
         let runs = spec.runs(Path::new("/s"));
@@ -321,6 +327,9 @@ mod tests {
         assert_eq!(runs[1].name, "cartpole-balance__td3.n_step=1,td3.mlp_dims=_256_256___s2");
         let tmp = tempfile::tempdir().unwrap();
         spec.validate(tmp.path()).unwrap();
+        // Neither logging to W&B nor a larger budget makes another sweep; other seeds do.
+        assert!(spec.same_sweep(&Spec { wandb: true, env_steps: 3000, ..spec.clone() }));
+        assert!(!spec.same_sweep(&Spec { seeds: vec![1], ..spec.clone() }));
         let mut bad = spec.clone();
         bad.grid.push(parse_axis("td3.no_such_key=1").unwrap());
         let msg = format!("{:#}", bad.validate(tmp.path()).unwrap_err());
