@@ -85,5 +85,7 @@ fn plot_of_a_directory_that_is_not_a_run_says_so() {
     let st = Command::new(env!("CARGO_BIN_EXE_iqrl")).arg("plot").arg(tmp.path()).output().unwrap();
     assert!(!st.status.success());
     let err = String::from_utf8_lossy(&st.stderr);
-    assert!(err.contains("no config.toml"), "{err}");
+    let dir = tmp.path().display().to_string();
+    assert!(err.contains(&format!("{dir} holds no run directory")), "{err}");
+    assert!(err.contains("config.toml"), "what a run directory holds: {err}");
 }

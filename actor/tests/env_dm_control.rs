@@ -14,7 +14,7 @@ use iqrl_actor::env::{describe, probe, VecEnv};
 use iqrl_actor::ActorError;
 use iqrl_common::env::env_seed;
 use iqrl_common::task_table::TASKS;
-use iqrl_common::tasks::{self, PAPER_TASKS};
+use iqrl_common::tasks::{self, Source, PAPER_TASKS};
 use iqrl_common::TaskSpec;
 
 fn venv_python() -> PathBuf {
@@ -78,7 +78,8 @@ fn task_table_equals_dm_control_specs() {
     let oracle: serde_json::Value = serde_json::from_str(&python(ALL_SPECS, &[])).unwrap();
     assert_eq!(oracle.as_object().unwrap().len(), TASKS.len());
     let mut wrong = Vec::new();
-    for t in tasks::all() {
+    // The Gymnasium tasks of the table have a test of their own (env_gym.rs).
+    for t in tasks::all().into_iter().filter(|t| t.source == Source::DmControl) {
         let live = oracle_spec(&t.name, &oracle[format!("{}:{}", t.domain, t.task)]);
         if TaskSpec::of(&t.name, 2).unwrap() != live {
             wrong.push(format!("{}-{}: dm_control gives {live:?}", t.domain, t.task));
