@@ -53,17 +53,6 @@ fn resume_cmd(dir: &Path, sets: &[&str]) -> Command {
     cmd
 }
 
-fn run_ok(mut cmd: Command) -> String {
-    let out = cmd.output().expect("iqrl runs");
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "iqrl failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
-
 fn run_err(mut cmd: Command) -> String {
     let out = cmd.output().expect("iqrl runs");
     assert!(!out.status.success(), "expected a refusal: {}", String::from_utf8_lossy(&out.stdout));
@@ -88,7 +77,7 @@ fn without_wall_time(csv: &Path) -> Vec<String> {
 fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    run_ok(train_cmd(&a));
+    run_ok(&mut train_cmd(&a));
 
     // B: killed after a checkpoint with an evaluation row written past it.
     let mut child =
@@ -121,7 +110,7 @@ fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
     let err = run_err(resume_cmd(&b, &["td3.lr=0.1"]));
     assert!(err.contains("`td3.lr` cannot change on --resume"), "{err}");
 
-    let out = run_ok(resume_cmd(&b, &[]));
+    let out = run_ok(&mut resume_cmd(&b, &[]));
     assert!(out.contains(&format!("RESUMED at env_step {step}")), "{out}");
 
     let (ea, eb) = (std::fs::read_to_string(a.join("eval.csv")).unwrap(), b.join("eval.csv"));

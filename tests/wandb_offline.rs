@@ -79,17 +79,6 @@ fn train_cmd(dir: &Path, env_steps: u64, home: &Path) -> Command {
     cmd
 }
 
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("the command runs");
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
-
 /// The offline W&B runs under `dir`, in order of their start.
 fn offline_runs(dir: &Path) -> Vec<Value> {
     let out = Command::new(PYTHON).arg(READER).arg(dir).output().expect("the reader runs");

@@ -7,9 +7,6 @@
 //! embedded interpreter; each keeps its work small.
 #![cfg(feature = "python")]
 
-use std::path::PathBuf;
-use std::process::Command;
-
 use iqrl_actor::env::{describe, probe, VecEnv};
 use iqrl_actor::ActorError;
 use iqrl_common::env::env_seed;
@@ -17,23 +14,8 @@ use iqrl_common::task_table::TASKS;
 use iqrl_common::tasks::{self, Source, PAPER_TASKS};
 use iqrl_common::TaskSpec;
 
-fn venv_python() -> PathBuf {
-    iqrl_actor::env::venv_dir().join("bin/python")
-}
-
-/// Runs `code` in the venv's Python with `args`; returns stdout. MUJOCO_GL=disabled:
-/// the oracle never renders.
-fn python(code: &str, args: &[&str]) -> String {
-    let out = Command::new(venv_python())
-        .arg("-c")
-        .arg(code)
-        .args(args)
-        .env("MUJOCO_GL", "disabled")
-        .output()
-        .expect("run .venv/bin/python (scripts/setup creates it)");
-    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
+mod support;
+use support::*;
 
 /// Every task's specs as plain dm_control states them: observation keys and shapes,
 /// action bounds (as float32), time limit in env steps (null: none).
@@ -142,31 +124,9 @@ fn parity(task: &str, seeds: &[u64], repeat: u32, steps: usize) {
     let actions: Vec<f32> = (0..steps * k * a_dim)
         .map(|j| ((j as f32 * 0.618_034).fract() * 2.0 - 1.0) * 0.999)
         .collect();
-    let dir = tempfile::tempdir().unwrap();
-    let (act_path, out_path) = (dir.path().join("actions.f32"), dir.path().join("plain.f32"));
-    std::fs::write(&act_path, actions.iter().flat_map(|a| a.to_le_bytes()).collect::<Vec<u8>>())
-        .unwrap();
-    let seeds_arg: Vec<String> = seeds.iter().map(u64::to_string).collect();
-    python(
-        PLAIN_LOOP,
-        &[
-            &t.domain,
-            &t.task,
-            &seeds_arg.join(","),
-            &repeat.to_string(),
-            &steps.to_string(),
-            act_path.to_str().unwrap(),
-            out_path.to_str().unwrap(),
-        ],
-    );
-    let plain: Vec<u32> = std::fs::read(&out_path)
-        .unwrap()
-        .chunks_exact(4)
-        .map(|b| u32::from_le_bytes(b.try_into().unwrap()))
-        .collect();
+    let plain = plain_loop(PLAIN_LOOP, &[&t.domain, &t.task], seeds, repeat, steps, &actions);
     assert_eq!(plain.len(), k * o_dim + steps * k * (o_dim + 3));
 
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
     let first = env.reset().unwrap();
     assert_eq!(bits(&first), plain[..k * o_dim], "{task}: reset observations");
     let mut at = k * o_dim;

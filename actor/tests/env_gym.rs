@@ -8,36 +8,18 @@
 //! directly by `.venv/bin/python` in a child process, not through the actor's helper.
 #![cfg(feature = "python")]
 
-use std::path::PathBuf;
-use std::process::Command;
-
 use iqrl_actor::env::{describe, probe, VecEnv};
 use iqrl_actor::ActorError;
 use iqrl_common::env::env_seed;
 use iqrl_common::gym_table::GYM_TASKS;
 use iqrl_common::TaskSpec;
 
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
+mod support;
+use support::*;
 
 /// The test environments' factory `f` as a file-path task.
 fn tiny(f: &str) -> String {
     format!("py:{}:{f}", repo().join("tests/envs/tiny_env.py").display())
-}
-
-/// Runs `code` in the venv's Python with `args` (tests/envs on PYTHONPATH); stdout.
-fn python(code: &str, args: &[&str]) -> String {
-    let out = Command::new(iqrl_actor::env::venv_dir().join("bin/python"))
-        .arg("-c")
-        .arg(code)
-        .args(args)
-        .env("MUJOCO_GL", "disabled")
-        .env("PYTHONPATH", repo().join("tests/envs"))
-        .output()
-        .expect("run .venv/bin/python (scripts/setup creates it)");
-    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
 }
 
 const GYM_SPECS: &str = r#"
@@ -138,29 +120,7 @@ fn parity(task: &str, plain: (&str, &str), seeds: &[u64], repeat: u32, steps: us
             (lo[d] + (hi[d] - lo[d]) * f).clamp(lo[d], hi[d])
         })
         .collect();
-    let dir = tempfile::tempdir().unwrap();
-    let (act_path, out_path) = (dir.path().join("actions.f32"), dir.path().join("plain.f32"));
-    std::fs::write(&act_path, actions.iter().flat_map(|a| a.to_le_bytes()).collect::<Vec<u8>>())
-        .unwrap();
-    let seeds_arg: Vec<String> = seeds.iter().map(u64::to_string).collect();
-    python(
-        PLAIN_LOOP,
-        &[
-            plain.0,
-            plain.1,
-            &seeds_arg.join(","),
-            &repeat.to_string(),
-            &steps.to_string(),
-            act_path.to_str().unwrap(),
-            out_path.to_str().unwrap(),
-        ],
-    );
-    let plain: Vec<u32> = std::fs::read(&out_path)
-        .unwrap()
-        .chunks_exact(4)
-        .map(|b| u32::from_le_bytes(b.try_into().unwrap()))
-        .collect();
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    let plain = plain_loop(PLAIN_LOOP, &[plain.0, plain.1], seeds, repeat, steps, &actions);
     let first = env.reset().unwrap();
     assert_eq!(bits(&first), plain[..k * o_dim], "{task}: reset observations");
     let mut at = k * o_dim;

@@ -31,6 +31,18 @@ pub fn set_all(cmd: &mut std::process::Command, agent: &[&str], sets: &[&str]) {
     }
 }
 
+/// Runs `cmd` to its end; its stdout, or a panic with both outputs if it failed.
+pub fn run_ok(cmd: &mut std::process::Command) -> String {
+    let out = cmd.output().expect("the command runs");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 /// `env_step` of each whole row of a CSV file (a row still being written is left out).
 pub fn row_steps(csv: &Path) -> Vec<u64> {
     let text = std::fs::read_to_string(csv).unwrap_or_default();
