@@ -62,19 +62,37 @@ fn plot_of_two_runs_writes_a_png_of_the_asked_size() {
     let len = std::fs::metadata(&out).unwrap().len();
     assert!(len > 10_000, "a figure with curves and text is more than {len} bytes");
 
+    // A second reference file adds its curves to the first's.
+    let other = tmp.path().join("other.csv");
+    std::fs::write(
+        &other,
+        "# another implementation\ntask,method,env_step,return_mean\n\
+         walker-walk,Other code,4000,100\nwalker-walk,Other code,16000,400\n",
+    )
+    .unwrap();
     let svg = tmp.path().join("fig.svg");
     let st = Command::new(env!("CARGO_BIN_EXE_iqrl"))
         .arg("plot")
         .args([a.root(), b.root()])
         .arg("--out")
         .arg(&svg)
+        .arg("--reference")
+        .arg(&reference)
+        .arg("--reference")
+        .arg(&other)
         .args(["--width", "1200", "--height", "400"])
         .output()
         .unwrap();
     assert!(st.status.success(), "iqrl plot failed: {}", String::from_utf8_lossy(&st.stderr));
     let text = std::fs::read_to_string(&svg).unwrap();
     assert!(text.contains(r#"width="1200""#) && text.contains(r#"height="400""#));
-    for want in ["walker-walk: eval return", "environment steps", "iQRL (2 seeds)", "latent rank"] {
+    for want in [
+        "walker-walk: eval return",
+        "environment steps",
+        "iQRL (2 seeds)",
+        "latent rank",
+        "Other code (reference)",
+    ] {
         assert!(text.contains(want), "the SVG has no text `{want}`");
     }
 }

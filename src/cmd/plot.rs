@@ -25,8 +25,9 @@ pub struct PlotArgs {
     /// Reference curves to draw beside the runs (published peers, or runs of another
     /// implementation), a CSV with columns
     /// `task,method,env_step,return_mean` (e.g. bench/reference/peers.csv).
+    /// Repeatable: each file's rows are added.
     #[arg(long, value_name = "CSV")]
-    reference: Option<PathBuf>,
+    reference: Vec<PathBuf>,
     /// Figure width in pixels.
     #[arg(long, default_value_t = 1500)]
     width: u32,
@@ -37,7 +38,7 @@ pub struct PlotArgs {
 
 /// Runs the command.
 pub fn run(a: PlotArgs) -> anyhow::Result<()> {
-    let (groups, refs) = data::load_groups(&a.runs, a.reference.as_deref())?;
+    let (groups, refs) = data::load_groups(&a.runs, &a.reference)?;
     let mut tasks: Vec<&str> = groups.iter().map(|g| g.task.as_str()).collect();
     tasks.dedup();
     let height = a.height.unwrap_or(420 * tasks.len() as u32);

@@ -27,8 +27,9 @@ pub struct ReportArgs {
     at: Vec<u64>,
     /// Reference rows (a CSV with columns `task,method,env_step,return_mean`, e.g.
     /// bench/reference/peers.csv); only the tasks of the runs are shown.
+    /// Repeatable: each file's rows are added.
     #[arg(long, value_name = "CSV")]
-    reference: Option<PathBuf>,
+    reference: Vec<PathBuf>,
     /// Also write the table to this file.
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
@@ -36,7 +37,7 @@ pub struct ReportArgs {
 
 /// Runs the command.
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
-    let (groups, refs) = data::load_groups(&a.runs, a.reference.as_deref())?;
+    let (groups, refs) = data::load_groups(&a.runs, &a.reference)?;
     let at = if a.at.is_empty() { default_steps(&groups)? } else { a.at.clone() };
     if at.contains(&0) {
         bail!("--at 0: env steps to report must be positive");

@@ -218,20 +218,20 @@ pub struct Group {
 }
 
 /// The runs under `paths` (see [`find_runs`]), loaded and grouped (see [`group`]), and
-/// the reference curves of `reference` when one is named: what `iqrl plot` and `iqrl
+/// the reference curves of every file of `references`: what `iqrl plot` and `iqrl
 /// report` both start from.
 pub fn load_groups(
     paths: &[std::path::PathBuf],
-    reference: Option<&Path>,
+    references: &[std::path::PathBuf],
 ) -> anyhow::Result<(Vec<Group>, Vec<Reference>)> {
     let runs = find_runs(paths)?
         .iter()
         .map(|d| Run::load(d).with_context(|| format!("loading run {}", d.display())))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let refs = match reference {
-        Some(p) => read_references(p)?,
-        None => Vec::new(),
-    };
+    let mut refs = Vec::new();
+    for p in references {
+        refs.extend(read_references(p)?);
+    }
     Ok((group(runs), refs))
 }
 
