@@ -16,15 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "disabled")
 import numpy as np  # noqa: E402
 from dm_control import suite  # noqa: E402
 
-GOLDEN = 0.6180339887498949
-
-
-def actions(t, k, low, high):
-    """Action batch of step t: the pattern iqrl's bench uses (see src/cmd/bench/env.rs)."""
-    a = low.size
-    idx = np.arange(t * k * a, (t + 1) * k * a, dtype=np.float64)
-    frac = (idx * GOLDEN) % 1.0
-    return (low + (high - low) * frac.reshape(k, a)).astype(np.float32)
+from action_pattern import actions  # noqa: E402 (bench/ is the script's folder)
 
 
 def main():

@@ -14,7 +14,6 @@
 
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 mod run_support;
 use run_support::*;
@@ -83,18 +82,7 @@ fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
     let mut child =
         train_cmd(&b).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("iqrl starts");
     let ckpts = b.join("checkpoints");
-    let deadline = Instant::now() + Duration::from_secs(600);
-    let killed_at = loop {
-        if let Some(step) = latest_checkpoint_step(&ckpts) {
-            if row_steps(&b.join("eval.csv")).iter().any(|&s| s > step) {
-                child.kill().unwrap();
-                break step;
-            }
-        }
-        assert!(child.try_wait().unwrap().is_none(), "run B ended before it could be killed");
-        assert!(Instant::now() < deadline, "run B wrote no checkpoint in 10 minutes");
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let killed_at = kill_past_a_checkpoint(&mut child, &b);
     assert!(!child.wait().unwrap().success(), "B was killed, not finished");
     let step = latest_checkpoint_step(&ckpts).unwrap();
     assert!(step < ENV_STEPS, "killed before the end (checkpoint at {killed_at}, latest {step})");

@@ -224,18 +224,7 @@ fn a_killed_and_resumed_run_continues_its_wandb_run_without_repeating_a_row() {
         .stderr(Stdio::null())
         .spawn()
         .expect("iqrl starts");
-    let deadline = Instant::now() + Duration::from_secs(600);
-    let checkpoint = loop {
-        if let Some(step) = latest_checkpoint_step(&dir.join("checkpoints")) {
-            if row_steps(&dir.join("eval.csv")).iter().any(|&s| s > step) {
-                child.kill().unwrap();
-                break step;
-            }
-        }
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
-        assert!(Instant::now() < deadline, "no checkpoint in 10 minutes");
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let checkpoint = kill_past_a_checkpoint(&mut child, &dir);
     child.wait().unwrap();
     // The sidecar outlives the killed run for its last pass: wait for its W&B run to end.
     let wandb_dir: PathBuf = dir.join("wandb");

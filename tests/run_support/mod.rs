@@ -3,6 +3,8 @@
 #![allow(dead_code)]
 
 use std::path::Path;
+use std::process::Child;
+use std::time::{Duration, Instant};
 
 /// A tiny agent (seconds per thousand env steps on one core): for tests of what runs
 /// around the agent, not of learning.
@@ -59,4 +61,23 @@ pub fn latest_checkpoint_step(ckpts: &Path) -> Option<u64> {
     let text = std::fs::read_to_string(ckpts.join(name.trim()).join("state.json")).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
     v["extra"]["env_step"].as_u64()
+}
+
+/// Waits until the run in `run` has gone on past its latest checkpoint (an eval row after
+/// it), then SIGKILLs `child`; returns that checkpoint's env step. Fails if the run ends
+/// first or writes no such checkpoint in 10 minutes.
+pub fn kill_past_a_checkpoint(child: &mut Child, run: &Path) -> u64 {
+    let deadline = Instant::now() + Duration::from_secs(600);
+    loop {
+        if let Some(step) = latest_checkpoint_step(&run.join("checkpoints")) {
+            if row_steps(&run.join("eval.csv")).iter().any(|&s| s > step) {
+                child.kill().unwrap();
+                return step;
+            }
+        }
+        let what = run.display();
+        assert!(child.try_wait().unwrap().is_none(), "{what} ended before it could be killed");
+        assert!(Instant::now() < deadline, "{what} wrote no checkpoint in 10 minutes");
+        std::thread::sleep(Duration::from_millis(5));
+    }
 }

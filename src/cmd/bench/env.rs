@@ -20,7 +20,7 @@ use iqrl_actor::env::VecEnv;
 use iqrl_common::env::env_seeds;
 use iqrl_common::tasks::Source;
 
-/// Golden-ratio step of the action pattern (same constant as bench/env_plain.py).
+/// Golden-ratio step of the action pattern (same constant as bench/action_pattern.py).
 const GOLDEN: f64 = 0.618_033_988_749_894_9;
 
 /// Flags of this command.
