@@ -101,20 +101,24 @@ fn draw_panel<DB: DrawingBackend>(
         .map(|r| (r.method.as_str(), within(&r.points, x_max)))
         .filter(|(_, points)| !points.is_empty())
         .collect();
-    let mut y_max = 0.0f64;
+    // The y axis fits the curves; an interval may reach at most half as high again
+    // (with 2 seeds the 95% t-interval is 12.7 standard errors wide each way, and would
+    // otherwise flatten the curves), and is cut at the top of the axis.
+    let (mut curve_max, mut band_max) = (0.0f64, 0.0f64);
     for b in &bands {
         for &(_, m, h, _) in &b.points {
-            y_max = y_max.max(m + h);
+            curve_max = curve_max.max(m);
+            band_max = band_max.max(m + h);
         }
     }
     for (_, points) in &refs {
         for &(_, y) in points {
-            y_max = y_max.max(y);
+            curve_max = curve_max.max(y);
         }
     }
     let x_max = if x_max > 0.0 { x_max * 1.02 } else { 1000.0 };
     let y_max = match panel {
-        Panel::Return => (y_max * 1.08).max(10.0),
+        Panel::Return => (band_max.min(1.5 * curve_max).max(curve_max) * 1.08).max(10.0),
         Panel::Rank | Panel::Codebook => 105.0,
     };
     let rank_col = groups.iter().flat_map(|g| &g.runs).find_map(|r| r.rank_column.as_deref());
@@ -146,7 +150,8 @@ fn draw_panel<DB: DrawingBackend>(
         any = true;
         let color = COLORS[i % COLORS.len()];
         if b.points.iter().any(|p| p.2 > 0.0) {
-            let mut poly: Vec<(f64, f64)> = b.points.iter().map(|p| (p.0, p.1 + p.2)).collect();
+            let mut poly: Vec<(f64, f64)> =
+                b.points.iter().map(|p| (p.0, (p.1 + p.2).min(y_max))).collect();
             poly.extend(b.points.iter().rev().map(|p| (p.0, (p.1 - p.2).max(0.0))));
             chart.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.2))))?;
         }
