@@ -8,7 +8,9 @@
 # replay), each side by side (alternating rounds, one process each) with the plain
 # PyTorch update of bench/torch_update.py, their ratio, GPU memory (peak allocated by
 # the caching allocator, the same measure on both sides), and the learner time that 1M
-# walker-walk env steps at UTD 1 would take (500k updates at action repeat 2).
+# walker-walk env steps at UTD 1 would take (500k updates at action repeat 2). Each mode
+# times ours in fp32 and in bf16 (`system.precision`) and the peer in float32 and under
+# torch.autocast in bf16, all in the same rounds.
 # Also runs the CUDA tests' binaries when they are present (.device/agent_update,
 # .device/device_replay), the ignored CUDA tests included. Expected to take about 4
 # minutes on an H100 (not yet measured).
@@ -46,10 +48,11 @@ for task in walker-walk dog-run; do
   for mode in "false host" "true host" "true device"; do
     read -r graphs sampling <<<"$mode"
     echo "== $task, cuda_graphs=$graphs replay_sampling=$sampling"
-    out="$(timeout 100 "$bin" bench learner --task "$task" --only-task --device cuda \
+    out="$(timeout 150 "$bin" bench learner --task "$task" --only-task --device cuda \
       --set "system.cuda_graphs=$graphs" --set "system.replay_sampling=$sampling" \
+      --precision fp32,bf16 --peer-autocast \
       --updates "$updates" --warmup 20 --rounds "$rounds" --peer python3 2>&1)"
-    echo "$out" | tail -n $((rounds + 2))
+    echo "$out" | tail -n $((rounds + 3))
     ups="$(echo "$out" | grep -o '^result .*' | grep -o 'updates_per_s=[0-9.]*' | head -1 | cut -d= -f2)"
     if [[ $task == walker-walk && -n $ups ]]; then
       python3 -c "print('1M walker-walk env steps (500k updates) at UTD 1: %.1f min of learner time' % (500000 / $ups / 60))"

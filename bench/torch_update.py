@@ -18,7 +18,10 @@ shift = atanh(offset / half_l), q = round_ste(tanh(x + shift) half_l - offset), 
 q / floor(L/2).
 
 Usage: python bench/torch_update.py [--device cpu|cuda] [--obs 24 --act 6 --latent 512]
-       [--updates 50] [--warmup 5] [--threads N] [--serve]
+       [--hidden 512,512] [--enc-hidden 256] [--updates 50] [--warmup 5] [--threads N]
+       [--autocast bf16] [--serve]
+With --autocast bf16 each update runs under `torch.autocast(device, torch.bfloat16)`,
+PyTorch's own mixed precision (the second peer of `iqrl bench learner --peer-autocast`).
        python bench/torch_update.py --oracle DIR
 Prints one line: `torch_update updates_per_s=<x> device=<d> obs=.. act=.. latent=..`.
 With --serve (how `iqrl bench learner --peer` drives it, alternating rounds with its own),
@@ -262,6 +265,9 @@ def main():
     ap.add_argument("--updates", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--hidden", default="512,512", help="hidden sizes of dynamics, actor, critics")
+    ap.add_argument("--enc-hidden", default="256", help="hidden sizes of the encoder")
+    ap.add_argument("--autocast", choices=["none", "bf16"], default="none")
     ap.add_argument("--serve", action="store_true")
     ap.add_argument("--oracle", metavar="DIR")
     a = ap.parse_args()
@@ -272,7 +278,17 @@ def main():
         return
     dev = torch.device(a.device)
     torch.manual_seed(0)
-    agent = IQRL(a.obs, a.act, a.latent, [8, 8], a.horizon, a.n_step, dev)
+    sizes = lambda text: [int(v) for v in text.split(",") if v]
+    agent = IQRL(a.obs, a.act, a.latent, [8, 8], a.horizon, a.n_step, dev,
+                 sizes(a.enc_hidden), sizes(a.hidden))
+    if a.autocast == "bf16":
+        plain_update = agent.update
+
+        def update(*args):
+            with torch.autocast(dev.type, dtype=torch.bfloat16):
+                return plain_update(*args)
+
+        agent.update = update
     L = max(a.horizon, a.n_step)
     buf_o = torch.randn(a.buffer, a.obs, device=dev)
     buf_a = torch.rand(a.buffer, a.act, device=dev) * 2 - 1
@@ -305,7 +321,7 @@ def main():
         dt = time.perf_counter() - t0
         mem = torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda" else 0
         print(f"torch_update updates_per_s={n / dt:.2f} device={a.device} obs={a.obs} act={a.act} "
-              f"latent={a.latent} batch={a.batch} gpu_mem_mib={mem:.0f}", flush=True)
+              f"latent={a.latent} batch={a.batch} autocast={a.autocast} gpu_mem_mib={mem:.0f}", flush=True)
 
     if not a.serve:
         timed(a.updates)

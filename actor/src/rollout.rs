@@ -73,6 +73,9 @@ struct Policy {
     version_env_step: u64,
     is_final: bool,
     loaded: u64,
+    /// Inference in bf16 only where this machine resolves `auto` to it (whatever the
+    /// learner's `system.precision`, unless that is fp32): it pays only with fast units.
+    compute: iqrl_common::precision::Compute,
 }
 
 impl Policy {
@@ -86,7 +89,13 @@ impl Policy {
             &spec.action_low,
             &spec.action_high,
         );
-        Self { vs, net, version: 0, version_env_step: 0, is_final: false, loaded: 0 }
+        use iqrl_common::precision::{resolve, Compute, Precision};
+        let compute = match cfg.system.precision {
+            Precision::Fp32 => Compute::Fp32,
+            Precision::Bf16 | Precision::Auto => resolve(Precision::Auto, tch::Device::Cpu).0,
+        };
+        let (version, version_env_step, is_final, loaded) = (0, 0, false, 0);
+        Self { vs, net, version, version_env_step, is_final, loaded, compute }
     }
 
     /// Loads the newest weights if there are newer ones; returns the version in use.
@@ -107,7 +116,8 @@ impl Policy {
 
     fn act(&self, obs: &[f32], k: usize, noise_std: f64) -> Result<Vec<f32>> {
         let t = tch::Tensor::from_slice(obs).reshape([k as i64, -1]);
-        let a = self.net.act(&t, noise_std).to_kind(tch::Kind::Float).reshape([-1]);
+        let a = iqrl_common::precision::scope(self.compute, || self.net.act(&t, noise_std));
+        let a = a.to_kind(tch::Kind::Float).reshape([-1]);
         Ok(Vec::<f32>::try_from(&a)?)
     }
 }

@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{CommonError, Result};
+pub use crate::precision::Precision;
 
 /// Every setting of a run. Sections: `train`, `td3`, `encoder`, `explore`, `system`,
 /// `distributed`, `custom_env`.
@@ -257,6 +258,12 @@ pub struct SystemConfig {
     /// memory, sampled with tensor ops and captured with the update by `cuda_graphs`), or
     /// "auto" (device when the update is CUDA-graphed, else host).
     pub replay_sampling: ReplaySampling,
+    /// What the linear layers compute in: "fp32" (default), "bf16" (products and their
+    /// backward in bfloat16; weights, optimiser state, LayerNorm, FSQ, losses and
+    /// targets in float32) or "auto" (bf16 only where the device has fast bf16 units).
+    /// The learner's update uses it; actors use bf16 for inference only where their own
+    /// hardware resolves `auto` to bf16.
+    pub precision: Precision,
 }
 
 /// `[distributed]`: how the learner service and its actors exchange data. The learner
@@ -440,6 +447,7 @@ impl Default for SystemConfig {
             envs_per_actor: 1,
             cuda_graphs: false,
             replay_sampling: ReplaySampling::Auto,
+            precision: Precision::Fp32,
         }
     }
 }

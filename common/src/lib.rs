@@ -10,6 +10,7 @@
 //! - [`fsq`]: Finite Scalar Quantization (Mentzer et al. 2023).
 //! - [`nets`]: the networks (MLP blocks, encoder, dynamics, actor, critics) with stable
 //!   parameter names.
+//! - [`precision`]: `system.precision`, the linear layers in bf16 inside a scope.
 //! - [`weights`]: the safetensors codec that moves weights between processes by name.
 //! - [`prom`]: Prometheus metrics: the text format and the bounded `/metrics` endpoint.
 //! - [`proto`]: the generated gRPC types of `proto/iqrl/v1/*.proto`.
@@ -22,6 +23,7 @@ pub mod error;
 pub mod fsq;
 pub mod gym_table;
 pub mod nets;
+pub mod precision;
 pub mod prom;
 pub mod proto;
 pub mod rundir;

@@ -11,12 +11,16 @@
 //! (what the authors' code ends up with: its `orthogonal_init` is given a parameter
 //! iterator, not modules, and changes nothing). The other networks always use PyTorch's
 //! default `nn.Linear` initialisation (uniform in +-1/sqrt(fan_in)).
+//!
+//! Every matrix product goes through [`crate::precision`], so that inside a bf16
+//! [`crate::precision::scope`] the linear layers compute in bfloat16 and return float32.
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{Config, Init};
 use crate::fsq::Fsq;
+use crate::precision;
 
 /// How the weights of a layer are initialised (the config's [`Init`]).
 pub type LayerInit = Init;
@@ -57,9 +61,14 @@ impl NormedLinear {
     }
 }
 
+/// A linear layer applied in the current compute kind.
+fn dense(l: &nn::Linear, x: &Tensor) -> Tensor {
+    precision::linear(x, &l.ws, l.bs.as_ref())
+}
+
 impl Module for NormedLinear {
     fn forward(&self, x: &Tensor) -> Tensor {
-        self.norm.forward(&self.linear.forward(x)).mish()
+        self.norm.forward(&dense(&self.linear, x)).mish()
     }
 }
 
@@ -92,7 +101,7 @@ impl Module for Mlp {
         for b in &self.hidden {
             h = b.forward(&h);
         }
-        self.out.forward(&h)
+        dense(&self.out, &h)
     }
 }
 
@@ -257,7 +266,7 @@ impl EnsembleLinear {
 
     /// `[E, B, in] -> [E, B, out]` in one `baddbmm`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        self.bias.baddbmm(x, &self.weight, 1.0, 1.0)
+        precision::baddbmm(&self.bias, x, &self.weight)
     }
 
     /// The layer applied to `cat([x1, x2], -1)` without building the concatenation: the
@@ -271,12 +280,12 @@ impl EnsembleLinear {
         let w2 = self.weight.narrow(1, n1, n2);
         let x1 = x1.unsqueeze(0).expand([e, b, n1], false);
         let x2 = x2.unsqueeze(0).expand([e, b, n2], false);
-        self.bias.baddbmm(&x1, &w1, 1.0, 1.0).baddbmm(&x2, &w2, 1.0, 1.0)
+        precision::baddbmm(&precision::baddbmm(&self.bias, &x1, &w1), &x2, &w2)
     }
 
     /// Member `k` alone, `[B, in] -> [B, out]` (the straightforward reference path).
     pub fn forward_member(&self, k: i64, x: &Tensor) -> Tensor {
-        x.matmul(&self.weight.get(k)) + self.bias.get(k)
+        precision::linear(x, &self.weight.get(k).tr(), Some(&self.bias.get(k).squeeze_dim(0)))
     }
 }
 

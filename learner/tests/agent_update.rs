@@ -4,7 +4,8 @@
 
 mod support;
 
-use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, Init, LossSign};
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, Init, LossSign, Precision};
+use iqrl_common::precision::Compute;
 use iqrl_learner::agent::{polyak, Agent};
 use iqrl_learner::diagnostics::latent_diagnostics;
 use iqrl_learner::replay::{Batch, ReplayBuffer};
@@ -103,6 +104,72 @@ fn cuda_graph_updates_equal_eager_updates_on_cuda() {
             assert!(d < 1e-4, "{role} {n}: graphed and eager weights differ by {d}");
         }
     }
+}
+
+/// `system.precision = "bf16"`: from the same weights and batches the updates follow the
+/// float32 ones to bf16's precision, they are not the float32 arithmetic (the products
+/// really run in bf16), and every weight, target and optimiser moment stays float32.
+fn bf16_updates_track_float32(device: Device) {
+    let mut cfg = small_cfg();
+    cfg.system.device = if device == Device::Cpu { "cpu".into() } else { "cuda".into() };
+    let r = replay(&cfg);
+    let mut full = Agent::new(&cfg, &dims(), device).unwrap();
+    cfg.system.precision = Precision::Bf16;
+    let mut half = Agent::new(&cfg, &dims(), device).unwrap();
+    assert_eq!(half.compute(), Compute::Bf16);
+    assert_eq!(full.compute(), Compute::Fp32);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut differs = false;
+    for step in 0..4 {
+        let host = r.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng).unwrap();
+        let batch = host.to_device(device, 7, 3);
+        tch::manual_seed(100 + step);
+        let a = values(&full.update_on(&batch));
+        tch::manual_seed(100 + step);
+        let b = values(&half.update_on(&batch));
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            if !["rep_loss", "rep_cosine", "critic_loss", "actor_loss", "q_mean"].contains(name)
+                || (x.is_nan() && y.is_nan())
+            {
+                continue;
+            }
+            // 8 bits of mantissa in every product, over a few updates.
+            let tol = 0.05 * (0.1 + x.abs().max(y.abs()));
+            assert!((x - y).abs() <= tol, "update {step}: {name} fp32 {x} vs bf16 {y}");
+            differs |= x != y;
+        }
+    }
+    assert!(differs, "bf16 gave exactly the float32 statistics: the products did not run in bf16");
+    for (role, vs) in half.stores() {
+        for (n, t) in vs.variables() {
+            assert_eq!(t.kind(), Kind::Float, "{role} {n}");
+        }
+    }
+    for (role, opt) in half.optimisers_mut() {
+        for (n, t) in opt.state().0 {
+            assert_eq!(t.kind(), Kind::Float, "{role} {n}");
+        }
+    }
+    // Acting runs in the agent's precision too, and gives float32 actions in bounds.
+    let obs = Tensor::randn([5, 7], (Kind::Float, device));
+    let act = half.act_tensor(&obs, 0.0);
+    assert_eq!(act.kind(), Kind::Float);
+    let gap = f64::try_from((act - full.act_tensor(&obs, 0.0)).abs().max()).unwrap();
+    assert!(gap < 0.1, "bf16 and fp32 actions differ by {gap}");
+}
+
+#[test]
+fn bf16_updates_track_float32_on_cpu() {
+    let _guard = lock();
+    bf16_updates_track_float32(Device::Cpu);
+}
+
+#[test]
+#[ignore = "needs a CUDA device; bench/gpu.sh runs it (--include-ignored)"]
+fn bf16_updates_track_float32_on_cuda() {
+    let _ = cuda_cfg();
+    let _guard = lock();
+    bf16_updates_track_float32(Device::Cuda(0));
 }
 
 #[test]

@@ -2,6 +2,7 @@
 //! encoder pass for both TD latents, the critic ensemble as one batched module, the
 //! critics out of autograd in the actor step, and no host-device synchronisation.
 
+use iqrl_common::precision;
 use tch::nn::Module;
 use tch::{Kind, Tensor};
 
@@ -14,13 +15,14 @@ impl Agent {
     /// One update on `batch`.
     pub fn update_on(&mut self, batch: &Batch) -> UpdateStats {
         let actor_step = self.next_update_steps_actor();
-        self.fast_update(batch, actor_step)
+        precision::scope(self.compute, || self.fast_update(batch, actor_step))
     }
 
     /// `(L_rep, mean cosine)` of Eq. (5) on `batch` with the current weights, no step;
     /// `None` without representation learning.
     pub fn representation_loss(&self, batch: &Batch) -> Option<(Tensor, Tensor)> {
-        self.online.rep.as_ref().map(|rep| self.rep_loss_fast(rep, batch))
+        let rep = self.online.rep.as_ref()?;
+        Some(precision::scope(self.compute, || self.rep_loss_fast(rep, batch)))
     }
 
     /// The update; `actor_step` says whether this is an actor update (the CUDA graphs

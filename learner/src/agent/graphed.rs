@@ -92,6 +92,11 @@ impl Agent {
     /// One update through the captured graphs (capturing them first, after the warm-up
     /// updates), on a batch from `source`. Only on CUDA; see the module docs.
     pub fn update_graphed(&mut self, source: BatchSource<'_>) -> Result<UpdateStats> {
+        // The capture records the kernels of the current compute kind.
+        iqrl_common::precision::scope(self.compute, || self.graphed_update(source))
+    }
+
+    fn graphed_update(&mut self, source: BatchSource<'_>) -> Result<UpdateStats> {
         let Device::Cuda(index) = self.device else {
             return Err(LearnerError::Torch(tch::TchError::Torch(
                 "CUDA graphs need a CUDA device (system.device)".into(),

@@ -42,6 +42,7 @@ use tch::{Device, Kind, Tensor};
 
 use iqrl_common::config::{ActorQ, Config, ReplaySampling, TargetEncoder};
 use iqrl_common::nets::{Actor, CriticEnsemble, Dynamics, Encoder, LayerInit, Mlp};
+use iqrl_common::precision::{self, Compute};
 use iqrl_common::weights;
 use iqrl_common::TaskSpec;
 
@@ -141,6 +142,8 @@ pub struct Agent {
     /// The device copy of the replay that [`Agent::update`] samples from when
     /// [`Agent::samples_on_device`] (built on first use).
     device_replay: Option<DeviceReplay>,
+    /// What the linear layers compute in (`system.precision` resolved for `device`).
+    compute: Compute,
 }
 
 /// The projection head of the ablation (paper Fig. 9) as the authors' code builds it:
@@ -236,6 +239,8 @@ impl Agent {
             actor: Adam::new(&online.actor_vs, cfg.td3.lr, 0.0),
         };
         let w: Vec<f32> = (0..e.horizon).map(|h| e.gamma_rep.powi(h as i32) as f32).collect();
+        let (compute, why) = precision::resolve(cfg.system.precision, device);
+        tracing::info!(precision = compute.name(), reason = %why, "learner precision");
         Ok(Self {
             cfg: cfg.clone(),
             dims: dims.clone(),
@@ -248,7 +253,13 @@ impl Agent {
             rng: ChaCha8Rng::seed_from_u64(cfg.train.seed ^ 0x5eed_2e9a_1a7e_u64),
             graphs: graphed::Graphs::default(),
             device_replay: None,
+            compute,
         })
+    }
+
+    /// What the linear layers of the update and of acting compute in.
+    pub fn compute(&self) -> Compute {
+        self.compute
     }
 
     /// The run configuration.
@@ -285,9 +296,11 @@ impl Agent {
     /// [`iqrl_common::nets::ActingPolicy::act`].
     pub fn act_tensor(&self, obs: &Tensor, noise_std: f64) -> Tensor {
         let net = &self.online;
-        tch::no_grad(|| {
-            let z = net.encoder.forward(&obs.to_device(self.device).to_kind(Kind::Float));
-            net.actor.explore(&net.actor.forward(&z), noise_std)
+        precision::scope(self.compute, || {
+            tch::no_grad(|| {
+                let z = net.encoder.forward(&obs.to_device(self.device).to_kind(Kind::Float));
+                net.actor.explore(&net.actor.forward(&z), noise_std)
+            })
         })
     }
 

@@ -10,6 +10,11 @@
 //! `--peer`, as many of the peer (a child process kept alive across rounds, `--serve`
 //! mode), so that both see the same machine load; the ratio is reported of the best
 //! rounds and of the medians.
+//!
+//! Mixed precision side by side: `--precision fp32,bf16` times one agent per precision
+//! in the same rounds, and `--peer-autocast` adds a second peer, the same plain update
+//! under `torch.autocast(.., torch.bfloat16)`, so that every ratio is also given against
+//! PyTorch's own mixed precision.
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
@@ -17,7 +22,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use iqrl_common::config::Config;
+use iqrl_common::config::{Config, Precision};
 use iqrl_common::TaskSpec;
 use iqrl_learner::agent::{replay_window, Agent};
 use iqrl_learner::replay::{DeviceReplay, ReplayBuffer};
@@ -51,6 +56,12 @@ pub struct BenchLearnerArgs {
     /// The plain PyTorch update the peer runs.
     #[arg(long, default_value = "bench/torch_update.py")]
     peer_script: String,
+    /// With `--peer`: also the peer under `torch.autocast` in bf16, as a second peer.
+    #[arg(long, requires = "peer")]
+    peer_autocast: bool,
+    /// The precisions of ours to time side by side, comma separated (fp32, bf16, auto).
+    #[arg(long, value_delimiter = ',', default_value = "fp32")]
+    precision: Vec<String>,
 }
 
 /// Runs the command.
@@ -60,8 +71,7 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
     if !a.only_task && !task.starts_with("dog") {
         tasks.push("dog-run".into());
     }
-    println!("threads: {}", tch::get_num_threads());
-    for t in tasks {
+    for (i, t) in tasks.into_iter().enumerate() {
         let mut flags = a.config.clone();
         flags.task = Some(t.clone());
         let extra = [iqrl_common::config::Override {
@@ -69,6 +79,13 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
             value: toml::Value::String(a.device.clone()),
         }];
         let cfg = flags.resolve(&extra)?;
+        if i == 0 {
+            // As in a run: `system.torch_threads` (0: libtorch's default), the peer alike.
+            if cfg.system.torch_threads > 0 {
+                tch::set_num_threads(cfg.system.torch_threads);
+            }
+            println!("threads: {}", tch::get_num_threads());
+        }
         bench_task(&a, &cfg, &TaskSpec::of(&t, cfg.train.action_repeat)?)?;
     }
     Ok(())
@@ -89,52 +106,80 @@ fn bench_task(a: &BenchLearnerArgs, cfg: &Config, spec: &TaskSpec) -> anyhow::Re
         cfg.system.cuda_graphs,
         cfg.system.replay_sampling,
     );
-    let mut ours = Ours::new(cfg, spec)?;
-    let mut peer = match &a.peer {
-        Some(python) => {
-            Some(Peer::start(python, &a.peer_script, a, cfg, ours.agent.device(), obs, act)?)
-        }
-        None => None,
+    let mut ours = Vec::new();
+    for name in &a.precision {
+        let mut c = cfg.clone();
+        c.system.precision = parse_precision(name)?;
+        let o = Ours::new(&c, spec)?;
+        let label = format!("iqrl[{}]", o.agent.compute().name());
+        ours.push((label, o, Vec::new()));
+    }
+    let Some((_, first, _)) = ours.first_mut() else {
+        bail!("--precision names no precision (give fp32, bf16 or auto)");
     };
-    ours.run(a.warmup)?;
+    let device = first.agent.device();
+    let mut peers = Vec::new();
+    if let Some(python) = &a.peer {
+        let start = |autocast| Peer::start(python, &a.peer_script, a, cfg, device, spec, autocast);
+        peers.push(("torch".to_string(), start("none")?, Vec::new()));
+        if a.peer_autocast {
+            peers.push(("torch[bf16-autocast]".to_string(), start("bf16")?, Vec::new()));
+        }
+    }
+    for (_, o, _) in ours.iter_mut() {
+        o.run(a.warmup)?;
+    }
+    let first = &mut ours[0].1;
     println!(
         "replay sampled on the {}; one batch takes {:.0} us on the host, {:.0} us on the device \
          (sync and sample, eager)",
-        if ours.agent.samples_on_device() { "device" } else { "host" },
-        ours.sample_micros(200)?,
-        ours.device_sample_micros(200)?
+        if first.agent.samples_on_device() { "device" } else { "host" },
+        first.sample_micros(200)?,
+        first.device_sample_micros(200)?
     );
-    let (mut mine, mut theirs) = (Vec::new(), Vec::new());
     for round in 1..=a.rounds {
-        let u = ours.timed(a.updates)?;
-        mine.push(u);
-        let mut line = format!("round {round}: iqrl updates_per_s={u:.2}");
-        if let Some(p) = peer.as_mut() {
+        let mut line = format!("round {round}:");
+        for (label, o, times) in ours.iter_mut() {
+            let u = o.timed(a.updates)?;
+            times.push(u);
+            line += &format!(" {label} updates_per_s={u:.2}");
+        }
+        for (label, p, times) in peers.iter_mut() {
             let v = p.timed(a.updates)?;
-            theirs.push(v);
-            line += &format!(" torch updates_per_s={v:.2} ratio={:.3}", u / v);
+            times.push(v);
+            line += &format!(" {label} updates_per_s={v:.2}");
         }
         println!("{line}");
     }
-    let mem = ours.gpu_memory();
-    let mut summary = format!(
-        "result {task}: updates_per_s={:.2} (best of {}; median {:.2}){mem}",
-        best(&mine),
-        mine.len(),
-        median(&mine)
-    );
-    if let Some(p) = peer.as_mut() {
-        summary += &format!(
-            "; torch updates_per_s={:.2} (median {:.2}){}; ratio_best={:.3} ratio_median={:.3}",
-            best(&theirs),
-            median(&theirs),
-            p.memory,
-            best(&mine) / best(&theirs),
-            median(&mine) / median(&theirs)
+    // The first line keeps the single-precision format that scripts read.
+    for (i, (label, o, mine)) in ours.iter().enumerate() {
+        let who = if i == 0 { String::new() } else { format!(" {label}") };
+        let mut summary = format!(
+            "result {task}{who}: updates_per_s={:.2} (best of {}; median {:.2}) precision={}{}",
+            best(mine),
+            mine.len(),
+            median(mine),
+            o.agent.compute().name(),
+            o.gpu_memory()
         );
+        for (peer, p, theirs) in &peers {
+            summary += &format!(
+                "; {peer} updates_per_s={:.2} (median {:.2}){} ratio_best={:.3} ratio_median={:.3}",
+                best(theirs),
+                median(theirs),
+                p.memory,
+                best(mine) / best(theirs),
+                median(mine) / median(theirs)
+            );
+        }
+        println!("{summary}");
     }
-    println!("{summary}");
     Ok(())
+}
+
+fn parse_precision(name: &str) -> anyhow::Result<Precision> {
+    let v = toml::Value::String(name.trim().to_string());
+    v.try_into().map_err(|_| anyhow::anyhow!("--precision {name:?}: expected fp32, bf16 or auto"))
 }
 
 fn best(v: &[f64]) -> f64 {
@@ -300,9 +345,11 @@ impl Peer {
         a: &BenchLearnerArgs,
         cfg: &Config,
         device: tch::Device,
-        obs: usize,
-        act: usize,
+        spec: &TaskSpec,
+        autocast: &str,
     ) -> anyhow::Result<Self> {
+        let (obs, act) = (spec.obs_dim, spec.action_dim);
+        let sizes = |v: &[i64]| v.iter().map(i64::to_string).collect::<Vec<_>>().join(",");
         if !std::path::Path::new(script).exists() {
             bail!("peer script {script} not found; run from the repository root or pass --peer-script");
         }
@@ -322,6 +369,9 @@ impl Peer {
             .args(["--n-step", &cfg.td3.n_step.to_string()])
             .args(["--warmup", &a.warmup.to_string()])
             .args(["--threads", &tch::get_num_threads().to_string()])
+            .args(["--hidden", &sizes(&cfg.td3.mlp_dims)])
+            .args(["--enc-hidden", &sizes(&cfg.encoder.mlp_dims)])
+            .args(["--autocast", autocast])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
