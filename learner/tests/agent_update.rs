@@ -118,6 +118,13 @@ fn bf16_updates_track_float32(device: Device) {
     let mut half = Agent::new(&cfg, &dims(), device).unwrap();
     assert_eq!(half.compute(), Compute::Bf16);
     assert_eq!(full.compute(), Compute::Fp32);
+    // Acting runs in the agent's precision too: float32 actions, close to float32's
+    // from the same weights, and not the same numbers.
+    let obs = Tensor::randn([5, 7], (Kind::Float, device));
+    let act = half.act_tensor(&obs, 0.0);
+    assert_eq!(act.kind(), Kind::Float);
+    let gap = f64::try_from((act - full.act_tensor(&obs, 0.0)).abs().max()).unwrap();
+    assert!(gap > 0.0 && gap < 0.05, "bf16 and fp32 actions differ by {gap}");
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut differs = false;
     for step in 0..4 {
@@ -150,12 +157,6 @@ fn bf16_updates_track_float32(device: Device) {
             assert_eq!(t.kind(), Kind::Float, "{role} {n}");
         }
     }
-    // Acting runs in the agent's precision too, and gives float32 actions in bounds.
-    let obs = Tensor::randn([5, 7], (Kind::Float, device));
-    let act = half.act_tensor(&obs, 0.0);
-    assert_eq!(act.kind(), Kind::Float);
-    let gap = f64::try_from((act - full.act_tensor(&obs, 0.0)).abs().max()).unwrap();
-    assert!(gap < 0.1, "bf16 and fp32 actions differ by {gap}");
 }
 
 #[test]
@@ -325,6 +326,8 @@ fn consistency_loss_ignores_observations_after_the_end() {
 fn fsq_latent_has_full_rank_at_initialisation() {
     let _guard = lock();
     let mut cfg = small_cfg();
+    // Section 3's claim is about the orthogonal initialisation.
+    cfg.encoder.init = Init::Orthogonal;
     cfg.encoder.latent_dim = 128; // 256 latent entries
     let a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     let obs = Tensor::randn([1024, 7], (Kind::Float, Device::Cpu));
