@@ -94,8 +94,7 @@ impl Policy {
             Precision::Fp32 => Compute::Fp32,
             Precision::Bf16 | Precision::Auto => resolve(Precision::Auto, tch::Device::Cpu).0,
         };
-        let (version, version_env_step, is_final, loaded) = (0, 0, false, 0);
-        Self { vs, net, version, version_env_step, is_final, loaded, compute }
+        Self { vs, net, version: 0, version_env_step: 0, is_final: false, loaded: 0, compute }
     }
 
     /// Loads the newest weights if there are newer ones; returns the version in use.

@@ -71,6 +71,9 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
     if !a.only_task && !task.starts_with("dog") {
         tasks.push("dog-run".into());
     }
+    // Every name is checked before anything is built; clap gives at least one.
+    let precisions: Vec<Precision> =
+        a.precision.iter().map(|n| parse_precision(n)).collect::<anyhow::Result<_>>()?;
     for (i, t) in tasks.into_iter().enumerate() {
         let mut flags = a.config.clone();
         flags.task = Some(t.clone());
@@ -86,12 +89,17 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
             }
             println!("threads: {}", tch::get_num_threads());
         }
-        bench_task(&a, &cfg, &TaskSpec::of(&t, cfg.train.action_repeat)?)?;
+        bench_task(&a, &cfg, &TaskSpec::of(&t, cfg.train.action_repeat)?, &precisions)?;
     }
     Ok(())
 }
 
-fn bench_task(a: &BenchLearnerArgs, cfg: &Config, spec: &TaskSpec) -> anyhow::Result<()> {
+fn bench_task(
+    a: &BenchLearnerArgs,
+    cfg: &Config,
+    spec: &TaskSpec,
+    precisions: &[Precision],
+) -> anyhow::Result<()> {
     let (task, obs, act) = (&spec.task, spec.obs_dim, spec.action_dim);
     let e = &cfg.encoder;
     println!(
@@ -107,17 +115,14 @@ fn bench_task(a: &BenchLearnerArgs, cfg: &Config, spec: &TaskSpec) -> anyhow::Re
         cfg.system.replay_sampling,
     );
     let mut ours = Vec::new();
-    for name in &a.precision {
+    for &p in precisions {
         let mut c = cfg.clone();
-        c.system.precision = parse_precision(name)?;
+        c.system.precision = p;
         let o = Ours::new(&c, spec)?;
         let label = format!("iqrl[{}]", o.agent.compute().name());
         ours.push((label, o, Vec::new()));
     }
-    let Some((_, first, _)) = ours.first_mut() else {
-        bail!("--precision names no precision (give fp32, bf16 or auto)");
-    };
-    let device = first.agent.device();
+    let device = ours[0].1.agent.device();
     let mut peers = Vec::new();
     if let Some(python) = &a.peer {
         let start = |autocast| Peer::start(python, &a.peer_script, a, cfg, device, spec, autocast);
