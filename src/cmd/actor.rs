@@ -79,7 +79,7 @@ pub struct ActorArgs {
 /// Runs the command.
 pub fn run(a: ActorArgs) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
-    super::local::watch_signals(stop.clone());
+    super::signals::watch(stop.clone()).context("installing SIGINT/SIGTERM")?;
     // Bound first, so that a taken port fails before anything else happens.
     let metrics_listener = super::learner::bind_metrics(a.metrics_listen)?;
     let opts = ClientOptions {

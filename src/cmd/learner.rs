@@ -166,6 +166,13 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     settings.metrics = metrics.map(std::sync::Arc::new);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let served = rt.block_on(async {
+        // Caught from here on: the address file below tells supervisors they may signal.
+        let signals =
+            super::signals::StopSignals::install().context("installing SIGINT/SIGTERM")?;
+        let stop = async {
+            let name = signals.recv().await;
+            tracing::info!(signal = name, "checkpointing and stopping");
+        };
         let listener = tokio::net::TcpListener::bind(a.listen)
             .await
             .with_context(|| format!("binding {}", a.listen))?;
@@ -175,7 +182,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
             std::fs::write(&tmp, bound.to_string()).and_then(|_| std::fs::rename(&tmp, f))?;
         }
         tracing::info!(addr = %bound, "listening");
-        service::run(listener, settings, backend, state, signalled()).await?;
+        service::run(listener, settings, backend, state, stop).await?;
         anyhow::Ok(())
     });
     rt.shutdown_timeout(std::time::Duration::from_secs(2));
@@ -201,22 +208,6 @@ fn with_resume_overrides(stored: Config, flags: &[Override]) -> anyhow::Result<C
         *slot = o.value.clone();
     }
     Ok(Config::from_toml_str(&toml::to_string(&value)?)?)
-}
-
-/// Resolves on SIGINT or SIGTERM.
-async fn signalled() {
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: checkpointing and stopping"),
-        _ = term => tracing::info!("SIGTERM: checkpointing and stopping"),
-    }
 }
 
 /// An address, boxed: the command's flags stay small beside the other subcommands'.

@@ -134,10 +134,9 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
         learner_cmd.arg("--wandb");
     }
     println!("run directory: {}", run_dir.display());
-    let mut procs = vec![spawn("learner", learner_cmd, &logs)?];
-
     let stop = Arc::new(AtomicBool::new(false));
-    watch_signals(stop.clone());
+    super::signals::watch(stop.clone()).context("installing SIGINT/SIGTERM")?;
+    let mut procs = vec![spawn("learner", learner_cmd, &logs)?];
     let addr = wait_for_addr(&addr_file, &mut procs[0], &stop)?;
     let url = format!("http://{addr}");
     println!(
@@ -333,30 +332,4 @@ fn progress_line(status: &Path, eval_csv: &Path, budget: Option<u64>, t: Duratio
         st["weights_version"].as_u64().unwrap_or(0),
         last_eval
     )
-}
-
-/// Sets `stop` on SIGINT or SIGTERM.
-pub fn watch_signals(stop: Arc<AtomicBool>) {
-    std::thread::spawn(move || {
-        let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() else {
-            return;
-        };
-        rt.block_on(async {
-            let mut term =
-                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-            let term = async {
-                match term.as_mut() {
-                    Some(t) => {
-                        t.recv().await;
-                    }
-                    None => std::future::pending::<()>().await,
-                }
-            };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {},
-                _ = term => {},
-            }
-        });
-        stop.store(true, Ordering::SeqCst);
-    });
 }

@@ -17,6 +17,7 @@ mod local;
 mod plot;
 mod policy;
 mod report;
+mod signals;
 #[cfg(feature = "python")]
 mod sweep;
 mod tasks;

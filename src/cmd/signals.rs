@@ -1,0 +1,59 @@
+//! SIGINT and SIGTERM, with their handlers installed when asked for rather than when a
+//! future is first polled. A supervisor (Slurm, Kubernetes, `deploy/bin/learner-start`)
+//! may send SIGTERM as soon as the learner has published its address; a handler installed
+//! later would leave that signal to the default action, which kills the process without
+//! its final checkpoint (exit 143).
+
+#[cfg(feature = "python")]
+use std::sync::{
+    atomic::{AtomicBool, Ordering},
+    Arc,
+};
+use tokio::signal::unix::{signal, Signal, SignalKind};
+
+/// Both stop signals, caught from the moment [`StopSignals::install`] returns.
+pub struct StopSignals {
+    interrupt: Signal,
+    terminate: Signal,
+}
+
+impl StopSignals {
+    /// Installs the handlers; must run inside a tokio runtime with I/O enabled.
+    pub fn install() -> std::io::Result<Self> {
+        Ok(Self {
+            interrupt: signal(SignalKind::interrupt())?,
+            terminate: signal(SignalKind::terminate())?,
+        })
+    }
+
+    /// Resolves on the first SIGINT or SIGTERM, with its name.
+    pub async fn recv(mut self) -> &'static str {
+        tokio::select! {
+            _ = self.interrupt.recv() => "SIGINT",
+            _ = self.terminate.recv() => "SIGTERM",
+        }
+    }
+}
+
+/// Sets `stop` on SIGINT or SIGTERM, from a thread of its own; returns once the handlers
+/// are installed, so a signal sent after this call is never fatal. For the commands that
+/// step environments on their own thread (`actor`, `local`).
+#[cfg(feature = "python")]
+pub fn watch(stop: Arc<AtomicBool>) -> std::io::Result<()> {
+    let (ready, installed) = std::sync::mpsc::channel();
+    std::thread::Builder::new().name("stop-signals".into()).spawn(move || {
+        let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+            Ok(rt) => rt,
+            Err(e) => return ready.send(Err(e)).unwrap_or(()),
+        };
+        let signals = match rt.block_on(async { StopSignals::install() }) {
+            Ok(s) => s,
+            Err(e) => return ready.send(Err(e)).unwrap_or(()),
+        };
+        let _ = ready.send(Ok(()));
+        let name = rt.block_on(signals.recv());
+        tracing::info!(signal = name, "stopping");
+        stop.store(true, Ordering::SeqCst);
+    })?;
+    installed.recv().map_err(|_| std::io::Error::other("the signal thread ended early"))?
+}
