@@ -1,32 +1,18 @@
 //! A supervisor may stop the learner the moment it has published its address (Slurm's
 //! and Kubernetes' SIGTERM, `deploy/bin/learner-start`): the learner must then still write
 //! its final checkpoint and exit 0, not die of the default action (exit 143). Each round
-//! watches the address file every millisecond and signals as soon as it appears.
+//! signals as soon as [`learner`] sees the address file (it polls every millisecond).
 
 mod distributed_support;
 
 use distributed_support::*;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Starts a fresh learner in `dir`, signals it with `sig` the instant its address file
-/// is written, and returns its exit status.
-fn stop_as_soon_as_listening(dir: &std::path::Path, sig: i32) -> std::process::ExitStatus {
-    let addr_file = dir.join("learner.addr");
-    let mut args: Vec<String> = vec![
-        "learner".into(),
-        "--listen".into(),
-        "127.0.0.1:0".into(),
-        "--addr-file".into(),
-        addr_file.display().to_string(),
-    ];
-    args.extend(fresh_args(&dir.join("run"), 1000, &[]));
-    let mut p = spawn(dir, "learner", &args);
-    let end = Instant::now() + Duration::from_secs(120);
-    while !std::fs::read_to_string(&addr_file).is_ok_and(|a| !a.trim().is_empty()) {
-        assert!(p.running(), "the learner exited before listening:\n{}", p.log_tail());
-        assert!(Instant::now() < end, "the learner did not listen in time:\n{}", p.log_tail());
-        std::thread::sleep(Duration::from_millis(1));
-    }
+/// is written, and asserts a clean exit with a final checkpoint.
+fn stop_as_soon_as_listening(dir: &std::path::Path, sig: i32) {
+    let (mut p, _addr) =
+        learner(dir, "learner", "127.0.0.1:0", &fresh_args(&dir.join("run"), 1000, &[]));
     p.signal(sig);
     let status = p.wait(Duration::from_secs(60));
     assert!(status.success(), "signal {sig} right after listening: {status}:\n{}", p.log_tail());
@@ -35,7 +21,6 @@ fn stop_as_soon_as_listening(dir: &std::path::Path, sig: i32) -> std::process::E
         "no final checkpoint after signal {sig}:\n{}",
         p.log_tail()
     );
-    status
 }
 
 #[test]

@@ -160,7 +160,9 @@ pub fn learner_of(
         }
         assert!(p.running(), "the learner exited early:\n{}", p.log_tail());
         assert!(Instant::now() < end, "the learner did not listen in time:\n{}", p.log_tail());
-        std::thread::sleep(Duration::from_millis(100));
+        // Returns within a millisecond of the address appearing, as a supervisor may
+        // signal that soon (`tests/learner_signals.rs`).
+        std::thread::sleep(Duration::from_millis(1));
     }
 }
 
