@@ -1,6 +1,8 @@
-//! The update step: the fast implementation equals the plain one (losses to 1e-5), EMA moves the momentum encoder by exactly tau, the actor updates every second
-//! step, the consistency loss ignores what follows an episode's end, the latent has
-//! full rank at initialisation with FSQ, and the agent's weights round-trip a checkpoint.
+//! The update step: the fast implementation equals the plain one (losses to 1e-5), EMA
+//! moves the momentum encoder by exactly tau, the actor updates every second step (and
+//! logged statistics carry its latest loss between), the consistency loss ignores what
+//! follows an episode's end, the latent has full rank at initialisation with FSQ, and the
+//! agent's weights round-trip a checkpoint.
 
 mod support;
 
@@ -280,6 +282,30 @@ fn actor_every_second_step_and_critic_targets_as_configured() {
             assert!(changed(&critic, "critic"), "the critic updates every step ({step})");
         }
     }
+}
+
+/// Logged statistics between actor steps carry the latest actor step's `L_pi`, so eval
+/// rows (taken after whatever update came last) have no NaN actor loss once the actor
+/// has stepped; before the first actor step it stays NaN.
+#[test]
+fn statistics_between_actor_steps_carry_the_latest_actor_loss() {
+    let _guard = lock();
+    let cfg = small_cfg();
+    let mut r = replay(&cfg);
+    let mut a = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    let actor_loss = |s: &iqrl_learner::agent::UpdateStats| {
+        s.values().into_iter().find(|(n, _)| *n == "actor_loss").unwrap().1
+    };
+    let first = a.update(&mut r).unwrap().carrying_actor_loss(None);
+    assert!(actor_loss(&first).is_nan(), "no actor step yet");
+    let second = a.update(&mut r).unwrap().carrying_actor_loss(Some(&first));
+    let third = a.update(&mut r).unwrap();
+    assert!(third.actor_loss.is_none(), "update 3 makes no actor step");
+    let third = third.carrying_actor_loss(Some(&second));
+    assert!(actor_loss(&second).is_finite());
+    assert_eq!(actor_loss(&third), actor_loss(&second));
+    let fourth = a.update(&mut r).unwrap().carrying_actor_loss(Some(&third));
+    assert_ne!(actor_loss(&fourth), actor_loss(&second), "update 4 reports its own");
 }
 
 #[test]

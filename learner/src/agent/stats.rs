@@ -53,6 +53,17 @@ impl UpdateStats {
         }
     }
 
+    /// These statistics, with `previous`'s `L_pi` where this update made no actor step:
+    /// a row logged between actor steps (every eval row, and train rows at odd update
+    /// counts) then shows the latest actor loss instead of NaN.
+    pub fn carrying_actor_loss(mut self, previous: Option<&UpdateStats>) -> Self {
+        if self.actor_loss.is_none() {
+            self.actor_loss =
+                previous.and_then(|p| p.actor_loss.as_ref()).map(Tensor::shallow_clone);
+        }
+        self
+    }
+
     /// The same statistics tensors (no copy).
     pub fn shallow_clone(&self) -> Self {
         let c = |t: &Tensor| t.shallow_clone();

@@ -137,7 +137,8 @@ impl Backend for AgentBackend {
     }
 
     fn update(&mut self, want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>> {
-        let stats = self.agent.update(&mut self.replay)?;
+        let stats =
+            self.agent.update(&mut self.replay)?.carrying_actor_loss(self.last_stats.as_ref());
         let values = want_stats
             .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect());
         self.last_stats = Some(stats);
