@@ -7,9 +7,17 @@
 //! What a pass says: the terminal transitions reach the targets without a bootstrap
 //! (a critic that bootstrapped through the fall would value falling like balancing),
 //! and every episode of the two environments runs to its own end. The untrained policy
-//! drops the pole within a few steps (returns about 5 to 10); the assertion asks for a
-//! mean deterministic eval return of [`LEARNED`] at some evaluation of the run. These
-//! are regression tests of one seed each, not statements about the method's average.
+//! drops the pole within a few steps (returns about 5 to 10); the assertion asks that the
+//! run ends balancing: once an evaluation reaches [`LEARNED`], every later one does,
+//! the final one included. These are regression tests of one seed each, not statements
+//! about the method's average.
+//!
+//! Why n-step 3: with one-step targets (the preset's n = 1) neither iQRL nor a plain TD3
+//! with the same settings keeps the balance in 12k env steps; both peak once and fall
+//! back to episodes of about 50 steps, while the critics' values are still rising
+//! (BENCHMARKS.md, "InvertedPendulum: lasting learning needs n-step targets"). With
+//! n = 3, seed 1 balances for good within 10k env steps in both modes and under both
+//! initialisations.
 
 use std::path::Path;
 use std::process::Command;
@@ -22,6 +30,7 @@ const TASK: &str = "gym:InvertedPendulum-v5";
 const LEARNED: f64 = 500.0;
 
 const SMALL: &[&str] = &[
+    "td3.n_step=3",
     "train.random_episodes=20",
     "train.eval_every_episodes=10",
     "train.eval_episodes=5",
@@ -48,9 +57,15 @@ fn eval_rows(run: &Path) -> Vec<(f64, f64, f64)> {
 
 fn assert_learns(rows: &[(f64, f64, f64)], what: &str) {
     let first = rows.first().unwrap().1;
-    let best = rows.iter().map(|r| r.1).fold(f64::MIN, f64::max);
     assert!(first < 100.0, "{what}: the first evaluation already balances: {rows:?}");
-    assert!(best >= LEARNED, "{what}: eval returns never reached {LEARNED}: {rows:?}");
+    let Some(learnt) = rows.iter().position(|r| r.1 >= LEARNED) else {
+        panic!("{what}: eval returns never reached {LEARNED}: {rows:?}");
+    };
+    assert!(
+        rows[learnt..].iter().all(|r| r.1 >= LEARNED),
+        "{what}: the balance learnt by env step {} was lost again: {rows:?}",
+        rows[learnt].0
+    );
 }
 
 #[test]

@@ -115,8 +115,9 @@ pub struct Td3Config {
     /// How the actor's objective (Eq. 7) combines the drawn critics: `min` as Eq. (7)
     /// is printed, or `mean` as the authors' code computes it.
     pub actor_q: ActorQ,
-    /// Weight initialisation of the critics: `orthogonal` or `torch_default` (what the
-    /// authors' code runs; README "Where the paper and the authors' code differ").
+    /// Weight initialisation of the critics: `torch_default` (what the authors' code runs,
+    /// the default) or `orthogonal` (Section 3 as printed); README "Where the paper and
+    /// the authors' code differ".
     pub critic_init: Init,
     /// n of the n-step TD target (1 or 3 in the paper).
     pub n_step: usize,
@@ -213,9 +214,9 @@ pub struct EncoderConfig {
     pub grad_clip: f64,
     /// Sign convention of Eq. (5); see README "Loss sign" for why the default is what it is.
     pub loss_sign: LossSign,
-    /// Weight initialisation of the encoder: `orthogonal` (paper Section 3: full rank at
-    /// the start) or `torch_default` (what the authors' code runs, and learned
-    /// cartpole-balance faster here).
+    /// Weight initialisation of the encoder: `torch_default` (what the authors' code runs,
+    /// and learned cartpole-balance faster here; the default) or `orthogonal` (paper
+    /// Section 3 as printed: full rank at the start).
     pub init: Init,
     /// Target of the consistency loss: momentum encoder or stop-gradient (ablation).
     pub target: TargetEncoder,
@@ -376,7 +377,7 @@ impl Default for Td3Config {
             num_critics: 2,
             critic_subset: 2,
             actor_q: ActorQ::Min,
-            critic_init: Init::Orthogonal,
+            critic_init: Init::TorchDefault,
             n_step: 1,
         }
     }
@@ -398,7 +399,7 @@ impl Default for EncoderConfig {
             horizon: 5,
             grad_clip: 20.0,
             loss_sign: LossSign::NegativeCosine,
-            init: Init::Orthogonal,
+            init: Init::TorchDefault,
             target: TargetEncoder::Ema,
             reward_head: false,
             projection_head: false,

@@ -6,10 +6,10 @@
 //! Parameter names are the struct fields' paths, e.g. `encoder.0.linear.weight`,
 //! `encoder.1.weight`, `actor.2.bias`, `critic.0.weight` (tch joins path parts with `.`).
 //! The encoder and the critics are initialised as `encoder.init` and `td3.critic_init`
-//! say: orthogonally (gain 1, zero bias, the default: the paper, Section 3, initialises
-//! the encoder so that the latent has full rank at the start) or with PyTorch's default
-//! (what the authors' code ends up with: its `orthogonal_init` is given a parameter
-//! iterator, not modules, and changes nothing). The other networks always use PyTorch's
+//! say: with PyTorch's default (the default: what the authors' code ends up with, since
+//! its `orthogonal_init` is given a parameter iterator, not modules, and changes nothing)
+//! or orthogonally (gain 1, zero bias: the paper, Section 3, initialises the encoder so
+//! that the latent has full rank at the start). The other networks always use PyTorch's
 //! default `nn.Linear` initialisation (uniform in +-1/sqrt(fan_in)).
 //!
 //! Every matrix product goes through [`crate::precision`], so that inside a bf16
