@@ -167,7 +167,9 @@ impl<E: BatchEnv> SyncTrainer<E> {
             if self.episode >= t.random_episodes as u64 {
                 let n = (transitions as f64 * t.utd).round() as u64;
                 for _ in 0..n {
-                    let stats = (self.agent.update(&mut self.replay)?)
+                    let stats = self
+                        .agent
+                        .update(&mut self.replay)?
                         .carrying_actor_loss(self.last_stats.as_ref());
                     if stats.updates % self.cfg.system.log_every_updates.max(1) == 0 {
                         self.log_train(&stats)?;
