@@ -298,6 +298,26 @@ mod tests {
     }
 
     #[test]
+    fn a_resumed_run_counts_rates_from_its_restored_counts() {
+        let p = Progress::with_mode(100_000, ProgressMode::Quiet);
+        let t0 = Instant::now();
+        let mut s = p.lock();
+        s.resume_from(36_000, 13_000);
+        s.prev.at = t0;
+        s.env_steps = 36_600;
+        s.updates = 13_300;
+        s.refresh_rates(t0 + Duration::from_secs(30));
+        let (upd, env) = (s.update_rate.unwrap(), s.env_rate.unwrap());
+        // 300 updates and 600 env steps in 30 s, not 13,300 since the process began.
+        assert!((upd - 10.0).abs() < 1e-9 && (env - 20.0).abs() < 1e-9, "{upd} {env}");
+        s.env_steps = 37_200;
+        s.updates = 13_600;
+        s.refresh_rates(t0 + Duration::from_secs(60));
+        // 62,800 env steps left at 20 per s.
+        assert!(s.line().ends_with("ETA 52m20s"), "{}", s.line());
+    }
+
+    #[test]
     fn eta_uses_the_average_rate_since_learning_began() {
         let p = Progress::with_mode(100_000, ProgressMode::Quiet);
         let t0 = Instant::now();

@@ -94,6 +94,9 @@ impl<E: BatchEnv> SyncTrainer<E> {
         me.env_step = state.env_step;
         me.episode = state.episode;
         me.evaluated_last = state.evaluated_last;
+        // Rates and the ETA count from here: the restored counts were not made in this
+        // process's time.
+        me.progress.resume_from(me.env_step, me.agent.updates());
         me.restored_stats = state
             .last_stats
             .map(|v| v.into_iter().map(|(n, bits)| (n, f64::from_bits(bits))).collect());
