@@ -15,14 +15,17 @@ use iqrl_learner::sync_trainer::SyncTrainer;
 use super::ConfigFlags;
 
 /// The keys `--set` may change on `--resume`: the budget, checkpoint cadence and
-/// retention, and logging. Every other key would make the continued run a different
-/// run from the one its checkpoint belongs to.
+/// retention, logging, and the CPU threads libtorch uses (a run moved to a machine
+/// with more cores learns the same way, though no longer bit for bit: sums over
+/// threads add in another order). Every other key would make the continued run a
+/// different run from the one its checkpoint belongs to.
 const RESUME_KEYS: &[&str] = &[
     "train.env_steps",
     "train.checkpoint_every_episodes",
     "train.checkpoint_every_minutes",
     "train.keep_checkpoints",
     "system.log_every_updates",
+    "system.torch_threads",
 ];
 
 /// Flags of this command.
@@ -131,6 +134,14 @@ fn resume_config(stored: Config, overrides: &[Override]) -> anyhow::Result<Confi
         );
     }
     let cfg = stored.with_overrides(overrides)?;
+    if cfg.system.torch_threads != stored.system.torch_threads {
+        tracing::warn!(
+            from = stored.system.torch_threads,
+            to = cfg.system.torch_threads,
+            "--resume with other torch threads: the run goes on with the same settings, but \
+             its results will not match an uninterrupted run bit for bit"
+        );
+    }
     if cfg != stored {
         tracing::warn!(
             overrides = ?overrides.iter().map(|o| format!("{}={}", o.key, o.value)).collect::<Vec<_>>(),
@@ -147,16 +158,21 @@ mod tests {
     #[test]
     fn resume_takes_only_budget_checkpoint_and_logging_keys() {
         let stored = Config::default();
-        let ok: Vec<Override> =
-            ["train.env_steps=5000", "system.log_every_updates=7", "train.keep_checkpoints=0"]
-                .iter()
-                .map(|s| s.parse().unwrap())
-                .collect();
+        let ok: Vec<Override> = [
+            "train.env_steps=5000",
+            "system.log_every_updates=7",
+            "train.keep_checkpoints=0",
+            "system.torch_threads=3",
+        ]
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
         let cfg = resume_config(stored.clone(), &ok).unwrap();
         assert_eq!(
             (cfg.train.env_steps, cfg.system.log_every_updates, cfg.train.keep_checkpoints),
             (5000, 7, 0)
         );
+        assert_eq!(cfg.system.torch_threads, 3);
         assert_eq!((cfg.td3, cfg.train.seed), (stored.td3.clone(), stored.train.seed));
         for bad in ["td3.lr=0.1", "train.seed=2", "train.task=cartpole-balance"] {
             let err = resume_config(stored.clone(), &[bad.parse().unwrap()]).unwrap_err();
