@@ -110,7 +110,8 @@ fn local_run_learns_inverted_pendulum_with_two_envs_ending_apart() {
     c.arg(LOCAL_STEPS.to_string());
     c.arg("--run-dir").arg(&run).args(["--progress-every", "30"]);
     set_all(&mut c, SMALL_AGENT, SMALL);
-    // Evaluations every ~2k env steps once balancing, so the second half has several.
+    // Evaluations every ~4k env steps once balancing (1000-step episodes), so the second
+    // half has several.
     c.args(["--set", "train.eval_every_episodes=4"]);
     let out = c.output().unwrap();
     let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
