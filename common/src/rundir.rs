@@ -128,8 +128,18 @@ impl RunDir {
     /// `parent/<task>-s<seed>-<YYYYmmdd-HHMMSS>`, with `-2`, `-3`, ... appended when two
     /// runs start within the same second.
     fn fresh_path(parent: &Path, task: &str, seed: u64) -> PathBuf {
-        let task = dir_name(task);
-        let base = format!("{task}-s{seed}-{}", utc_stamp(std::time::SystemTime::now()));
+        Self::fresh(parent, &format!("{}-s{seed}", dir_name(task)))
+    }
+
+    /// `parent/<task>-seeds<a>-<b>-..-<YYYYmmdd-HHMMSS>`: where `iqrl train --seeds`
+    /// puts its seeds' run directories (`s<seed>/` each) when no `--run-dir` is given.
+    pub fn fresh_group_path(parent: &Path, task: &str, seeds: &[u64]) -> PathBuf {
+        let seeds: Vec<String> = seeds.iter().map(u64::to_string).collect();
+        Self::fresh(parent, &format!("{}-seeds{}", dir_name(task), seeds.join("-")))
+    }
+
+    fn fresh(parent: &Path, name: &str) -> PathBuf {
+        let base = format!("{name}-{}", utc_stamp(std::time::SystemTime::now()));
         let mut p = parent.join(&base);
         let mut n = 2;
         while p.exists() {

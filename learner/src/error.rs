@@ -27,6 +27,9 @@ pub enum LearnerError {
     /// The learner service could not start or stopped; the message says why.
     #[error("service: {0}")]
     Service(String),
+    /// Several seeds cannot be trained as one batch; the message says which setting.
+    #[error("seed batch: {0}")]
+    SeedBatch(String),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

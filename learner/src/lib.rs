@@ -10,6 +10,8 @@
 //! - [`schedule`]: the exploration noise schedule.
 //! - [`checkpoint`]: atomic checkpoints of everything a run needs to resume.
 //! - [`sync_trainer`]: the synchronous trainer (paper Algorithm 1 in one process).
+//! - [`seed_batch`]: several seeds' agents trained by one update batched over a leading
+//!   seed dimension.
 //! - [`metrics`]: CSV and TensorBoard writers of a run directory.
 //! - [`service`]: the gRPC learner service (ingest, weights, evaluation reports) and the
 //!   learner loop behind it, started by [`service::run`].
@@ -30,6 +32,7 @@ pub mod metrics;
 pub mod rate_limit;
 pub mod replay;
 pub mod schedule;
+pub mod seed_batch;
 pub mod service;
 pub mod sync_trainer;
 pub mod torch_ext;

@@ -3,6 +3,9 @@
 //! environments (actor 0 of the run's seeds) and one evaluation environment per
 //! `train.eval_episodes`. `--resume RUN_DIR`
 //! continues an interrupted run from its latest checkpoint, with the config stored there.
+//! `--seeds 1,2,3` trains several seeds in one process (`seeds`).
+
+mod seeds;
 
 use anyhow::{bail, Context};
 use clap::Args;
@@ -36,10 +39,16 @@ pub struct TrainArgs {
     /// Run seed (same as `--set train.seed=S`).
     #[arg(long, conflicts_with = "resume")]
     seed: Option<u64>,
+    /// Train these seeds in one process, their updates batched over the seeds (e.g.
+    /// `--seeds 1,2,3`); each seed gets its own run directory `s<seed>/` under the
+    /// group's directory (`--run-dir`, or `runs/<task>-seeds1-2-3-<time>/`).
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["seed", "resume", "wandb"])]
+    seeds: Vec<u64>,
     /// Environment steps to train for (same as `--set train.env_steps=N`).
     #[arg(long)]
     env_steps: Option<u64>,
-    /// Write the run here instead of `runs/<task>-s<seed>-<time>/`.
+    /// Write the run here instead of `runs/<task>-s<seed>-<time>/` (with `--seeds`: the
+    /// group's directory).
     #[arg(long, value_name = "DIR", conflicts_with = "resume")]
     run_dir: Option<std::path::PathBuf>,
     /// Continue the run in RUN_DIR from its latest checkpoint, with its `config.toml`
@@ -67,6 +76,17 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             value: toml::Value::Integer(n as i64),
         });
     }
+    if !a.seeds.is_empty() {
+        return seeds::run_new(&a, &extra);
+    }
+    if let Some(dir) = a.resume.as_deref().filter(|d| seeds::is_group(d)) {
+        if a.config.task.is_some() || a.config.config.is_some() {
+            bail!("--resume takes the runs' own config.toml; drop --task and --config");
+        }
+        let mut overrides = a.config.set.clone();
+        overrides.extend(extra);
+        return seeds::run_resume(dir, &overrides);
+    }
     let (cfg, run) = match &a.resume {
         Some(dir) => {
             if a.config.task.is_some() || a.config.config.is_some() {
@@ -87,11 +107,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     };
     crate::logfile::attach(&run.log_path("train"))?;
     println!("RUN_DIR {}", run.root().display());
-    let t = &cfg.train;
-    let env = VecEnv::new(&t.task, cfg.system.envs_per_actor, t.seed, 0, t.action_repeat)?;
-    let eval_seeds = env_seeds(t.seed, EVAL_ACTOR_ID, t.eval_episodes.max(1) as usize);
-    let eval_env = VecEnv::with_seeds(&t.task, &eval_seeds, t.action_repeat)?;
-    iqrl_actor::env::check_same_shape(env.spec(), &iqrl_common::TaskSpec::of_config(&cfg)?)?;
+    let (env, eval_env) = envs(&cfg)?;
     let mut trainer = match a.resume {
         Some(_) => {
             let root = run.root().display().to_string();
@@ -120,6 +136,16 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     }
     println!("RUN_DIR {}", trainer.run_dir().root().display());
     Ok(())
+}
+
+/// The training environments of a run (actor 0 of its seed) and its evaluation ones.
+fn envs(cfg: &Config) -> anyhow::Result<(VecEnv, VecEnv)> {
+    let t = &cfg.train;
+    let env = VecEnv::new(&t.task, cfg.system.envs_per_actor, t.seed, 0, t.action_repeat)?;
+    let eval_seeds = env_seeds(t.seed, EVAL_ACTOR_ID, t.eval_episodes.max(1) as usize);
+    let eval_env = VecEnv::with_seeds(&t.task, &eval_seeds, t.action_repeat)?;
+    iqrl_actor::env::check_same_shape(env.spec(), &iqrl_common::TaskSpec::of_config(cfg)?)?;
+    Ok((env, eval_env))
 }
 
 /// The run's stored config with `overrides` applied; a key outside [`RESUME_KEYS`] is

@@ -30,7 +30,7 @@ pub struct UpdateStats {
 impl UpdateStats {
     /// The statistics of update number `updates` from its parts: `rep` = (`L_rep`, mean
     /// cosine, gradient norm), the critics' values `q: [E, B]` and the TD target `y: [B]`.
-    pub(super) fn of_update(
+    pub(crate) fn of_update(
         updates: u64,
         rep: [Tensor; 3],
         critic_loss: Tensor,

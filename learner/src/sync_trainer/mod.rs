@@ -27,6 +27,9 @@
 //! `env_seed(seed, EVAL_ACTOR_ID, i)`.
 
 mod resume;
+mod seeds;
+
+pub use seeds::SeedGroup;
 
 use std::time::Instant;
 
@@ -137,6 +140,11 @@ impl<E: BatchEnv> SyncTrainer<E> {
     /// The run directory.
     pub fn run_dir(&self) -> &RunDir {
         &self.run
+    }
+
+    /// The run's configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
     }
 
     /// The agent.

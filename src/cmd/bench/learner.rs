@@ -187,11 +187,11 @@ fn parse_precision(name: &str) -> anyhow::Result<Precision> {
     v.try_into().map_err(|_| anyhow::anyhow!("--precision {name:?}: expected fp32, bf16 or auto"))
 }
 
-fn best(v: &[f64]) -> f64 {
+pub(super) fn best(v: &[f64]) -> f64 {
     v.iter().copied().fold(f64::NAN, f64::max)
 }
 
-fn median(v: &[f64]) -> f64 {
+pub(super) fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     if s.is_empty() {
@@ -206,22 +206,22 @@ fn median(v: &[f64]) -> f64 {
 }
 
 /// Our agent on a replay of synthetic episodes.
-struct Ours {
-    agent: Agent,
-    replay: ReplayBuffer,
+pub(super) struct Ours {
+    pub(super) agent: Agent,
+    pub(super) replay: ReplayBuffer,
     /// The transitions that arrive between updates.
-    arrivals: Arrivals,
+    pub(super) arrivals: Arrivals,
 }
 
 /// Synthetic transitions into stream 1 of a replay (episodes of 500 steps, truncated).
-struct Arrivals {
+pub(super) struct Arrivals {
     rng: rand_chacha::ChaCha8Rng,
     /// Steps into the open episode (`None`: none open).
     step: Option<u32>,
 }
 
 impl Arrivals {
-    fn push(&mut self, replay: &mut ReplayBuffer) -> anyhow::Result<()> {
+    pub(super) fn push(&mut self, replay: &mut ReplayBuffer) -> anyhow::Result<()> {
         let (obs, act) = (replay.obs_dim(), replay.action_dim());
         let rng = &mut self.rng;
         let mut v =
@@ -241,7 +241,7 @@ impl Arrivals {
 }
 
 impl Ours {
-    fn new(cfg: &Config, spec: &TaskSpec) -> anyhow::Result<Self> {
+    pub(super) fn new(cfg: &Config, spec: &TaskSpec) -> anyhow::Result<Self> {
         let (obs, act) = (spec.obs_dim, spec.action_dim);
         let device = iqrl_learner::device::device_of(cfg)?;
         let agent = Agent::new(cfg, spec, device)?;
@@ -262,7 +262,7 @@ impl Ours {
 
     /// `n` updates (each after one new transition), then waits for the device (reads one
     /// loss).
-    fn run(&mut self, n: u64) -> anyhow::Result<()> {
+    pub(super) fn run(&mut self, n: u64) -> anyhow::Result<()> {
         let mut last = None;
         for _ in 0..n {
             self.arrivals.push(&mut self.replay)?;
@@ -274,7 +274,7 @@ impl Ours {
         Ok(())
     }
 
-    fn timed(&mut self, n: u64) -> anyhow::Result<f64> {
+    pub(super) fn timed(&mut self, n: u64) -> anyhow::Result<f64> {
         let start = Instant::now();
         self.run(n)?;
         Ok(n as f64 / start.elapsed().as_secs_f64())

@@ -4,6 +4,7 @@
 mod env;
 mod ingest;
 mod learner;
+mod seeds;
 
 use clap::Subcommand;
 
@@ -17,6 +18,9 @@ pub enum BenchCommand {
     Learner(learner::BenchLearnerArgs),
     /// Transitions/s the learner stores from M synthetic actors, and weight latency.
     Ingest(ingest::BenchIngestArgs),
+    /// Agent updates/s of several seeds in one batched learner, against one process per
+    /// seed and against one seed alone.
+    Seeds(seeds::BenchSeedsArgs),
 }
 
 /// Runs one benchmark.
@@ -26,5 +30,6 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Env(a) => env::run(a),
         BenchCommand::Learner(a) => learner::run(a),
         BenchCommand::Ingest(a) => ingest::run(a),
+        BenchCommand::Seeds(a) => seeds::run(a),
     }
 }

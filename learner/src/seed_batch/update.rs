@@ -1,0 +1,225 @@
+//! The update of `agent::fast` over a leading seed dimension: the same three steps in
+//! Algorithm 1's order, each loss computed per seed (`[S]`) and summed for backward.
+
+use tch::{nn, Device, Kind, Tensor};
+
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign};
+use iqrl_common::fsq::Fsq;
+use iqrl_common::precision;
+use iqrl_common::TaskSpec;
+
+use super::nets::{clip_grad_norm_per_seed, Actor, Critic, Encoder, Mlp, Vars};
+use super::SeedBatch;
+use crate::agent::{polyak, UpdateStats};
+use crate::replay::Batch;
+
+/// The stacked networks, read from the stacked stores (online, then targets).
+pub(super) struct Nets {
+    encoder: Encoder,
+    dynamics: Mlp,
+    actor: Actor,
+    critic: Critic,
+    target_encoder: Encoder,
+    target_actor: Actor,
+    target_critic: Critic,
+}
+
+impl Nets {
+    /// `stores` in the order of [`super::ROLES`].
+    pub(super) fn new(
+        cfg: &Config,
+        dims: &TaskSpec,
+        stores: &[nn::VarStore],
+        fsq: Option<Fsq>,
+        device: Device,
+    ) -> Self {
+        let (enc_h, dyn_h, mlp_h) = (
+            cfg.encoder.mlp_dims.len(),
+            cfg.encoder.dynamics_mlp_dims.len(),
+            cfg.td3.mlp_dims.len(),
+        );
+        let v: Vec<Vars> = stores.iter().map(Vars::of).collect();
+        let low = Tensor::from_slice(&dims.action_low).to_device(device);
+        let high = Tensor::from_slice(&dims.action_high).to_device(device);
+        let actor = |v: &Vars| Actor {
+            mlp: Mlp::new(v, "actor", mlp_h),
+            scale: (&high - &low) / 2.0,
+            center: (&high + &low) / 2.0,
+            low: low.shallow_clone(),
+            high: high.shallow_clone(),
+        };
+        Self {
+            encoder: Encoder { mlp: Mlp::new(&v[0], "encoder", enc_h), fsq: fsq.clone() },
+            dynamics: Mlp::new(&v[0], "dynamics", dyn_h),
+            target_encoder: Encoder { mlp: Mlp::new(&v[1], "encoder", enc_h), fsq },
+            actor: actor(&v[2]),
+            target_actor: actor(&v[3]),
+            critic: Critic::new(&v[4], "critic", mlp_h),
+            target_critic: Critic::new(&v[5], "critic", mlp_h),
+        }
+    }
+}
+
+/// The seeds' batches stacked: every field `[S, ...]`.
+fn stack(batches: &[Batch]) -> Batch {
+    let st = |f: fn(&Batch) -> &Tensor| {
+        Tensor::stack(&batches.iter().map(|b| f(b).shallow_clone()).collect::<Vec<_>>(), 0)
+    };
+    Batch {
+        obs: st(|b| &b.obs),
+        action: st(|b| &b.action),
+        reward: st(|b| &b.reward),
+        valid: st(|b| &b.valid),
+        nstep_return: st(|b| &b.nstep_return),
+        bootstrap_discount: st(|b| &b.bootstrap_discount),
+        bootstrap_index: st(|b| &b.bootstrap_index),
+    }
+}
+
+impl SeedBatch {
+    /// One update of every seed, seed `k` on `batches[k]`; target policy smoothing
+    /// draws fresh standard normal noise `[S, B, act]`. Returns each seed's statistics.
+    pub fn update_on(&mut self, batches: &[Batch]) -> Vec<UpdateStats> {
+        assert_eq!(batches.len(), self.seeds, "one batch per seed");
+        let s = batches[0].action.size();
+        let noise = Tensor::randn([self.seeds as i64, s[0], s[2]], (Kind::Float, self.device));
+        self.update_with_noise(batches, &noise)
+    }
+
+    /// [`Self::update_on`] with given smoothing noise `[S, B, act]` (seed `k`'s row is
+    /// what agent `k` would have drawn), for the equivalence tests.
+    pub fn update_with_noise(&mut self, batches: &[Batch], noise: &Tensor) -> Vec<UpdateStats> {
+        let batch = stack(batches);
+        let actor_step = (self.updates + 1).is_multiple_of(self.cfg.td3.actor_update_freq as u64);
+        precision::scope(self.compute, || self.update_stacked(&batch, noise, actor_step))
+    }
+
+    fn update_stacked(
+        &mut self,
+        batch: &Batch,
+        noise: &Tensor,
+        actor_step: bool,
+    ) -> Vec<UpdateStats> {
+        self.updates += 1;
+        let (e, q) = (self.cfg.encoder.clone(), self.cfg.td3.clone());
+
+        // 1. Representation, Eq. (5), per seed.
+        let (rep_loss, rep_cos) = self.rep_loss(batch);
+        self.rep_opt.zero_grad();
+        rep_loss.sum(Kind::Float).backward();
+        let rep_gn = clip_grad_norm_per_seed(self.rep_opt.params(), e.grad_clip);
+        self.rep_opt.step();
+        polyak(&self.stores[1], &self.stores[0], e.tau);
+
+        // 2. Critic, Eq. (6), on latents of the updated online encoder (no gradient).
+        let (z, z_boot) = self.td_latents(batch);
+        let y = tch::no_grad(|| {
+            let n = &self.nets;
+            let a = n.target_actor.forward(&z_boot);
+            let scale = &n.actor.scale;
+            let eps = (noise * q.policy_noise).clamp(-q.noise_clip, q.noise_clip) * scale;
+            let a = (a + eps).clamp_tensor(Some(&n.actor.low), Some(&n.actor.high));
+            let q_min = n.target_critic.forward(&z_boot, &a).amin(1, false); // [S, B]
+            &batch.nstep_return + &batch.bootstrap_discount * q_min
+        });
+        let qv = self.nets.critic.forward(&z, &batch.action.select(2, 0)); // [S, E, B]
+        let critic_loss = (&qv - y.unsqueeze(1))
+            .square()
+            .mean_dim(2, false, Kind::Float)
+            .sum_dim_intlist(1, false, Kind::Float);
+        self.critic_opt.zero_grad();
+        critic_loss.sum(Kind::Float).backward();
+        let critic_gn = clip_grad_norm_per_seed(self.critic_opt.params(), 0.0);
+        self.critic_opt.step();
+        if q.critic_target_update == CriticTargetUpdate::EveryUpdate {
+            polyak(&self.stores[5], &self.stores[4], q.tau);
+        }
+
+        // 3. Actor, Eq. (7), every `actor_update_freq` updates; the critics are
+        // constants of L_pi, so their weights leave autograd for this step.
+        let actor_loss = actor_step.then(|| {
+            let a = self.nets.actor.forward(&z);
+            set_requires_grad(self.critic_opt.params(), false);
+            let qa = self.nets.critic.forward(&z, &a);
+            let value = match q.actor_q {
+                ActorQ::Min => qa.amin(1, false),
+                ActorQ::Mean => qa.mean_dim(1, false, Kind::Float),
+            };
+            let loss = -value.mean_dim(1, false, Kind::Float); // [S]
+            self.actor_opt.zero_grad();
+            loss.sum(Kind::Float).backward();
+            set_requires_grad(self.critic_opt.params(), true);
+            self.actor_opt.step();
+            polyak(&self.stores[3], &self.stores[2], q.tau);
+            if q.critic_target_update == CriticTargetUpdate::WithActor {
+                polyak(&self.stores[5], &self.stores[4], q.tau);
+            }
+            loss.detach()
+        });
+
+        let (qv, rep_loss) = (qv.detach(), rep_loss.detach());
+        let critic_loss = critic_loss.detach();
+        (0..self.seeds as i64)
+            .map(|k| {
+                UpdateStats::of_update(
+                    self.updates,
+                    [rep_loss.get(k), rep_cos.get(k), rep_gn.get(k)],
+                    critic_loss.get(k),
+                    actor_loss.as_ref().map(|l| l.get(k)),
+                    &qv.get(k),
+                    &y.get(k),
+                    critic_gn.get(k),
+                )
+            })
+            .collect()
+    }
+
+    /// `(L_rep, mean cosine)` of Eq. (5) per seed, `[S]` each: the latent rollout
+    /// `z_{h+1} = f(z_h + d(z_h, a_h))` against one target-encoder pass over `o_1..o_H`.
+    fn rep_loss(&self, batch: &Batch) -> (Tensor, Tensor) {
+        let n = &self.nets;
+        let h = self.cfg.encoder.horizon as i64;
+        let sz = batch.obs.size();
+        let (s, b, od) = (sz[0], sz[1], sz[3]);
+        let z0 = n.encoder.forward(&batch.obs.select(2, 0)); // [S, B, D]
+        let d = z0.size()[2];
+        let target = tch::no_grad(|| {
+            n.target_encoder.forward(&batch.obs.narrow(2, 1, h).reshape([s, b * h, od]))
+        })
+        .view([s, b, h, d]);
+        let mut z = z0;
+        let mut preds = Vec::with_capacity(h as usize);
+        for i in 0..h {
+            let x = Tensor::cat(&[&z, &batch.action.select(2, i)], -1);
+            z = n.encoder.quantize(&(&z + n.dynamics.forward(&x)));
+            preds.push(z.shallow_clone());
+        }
+        let cos = Tensor::cosine_similarity(&Tensor::stack(&preds, 2), &target, -1, 1e-8); // [S, B, H]
+        let valid = batch.valid.narrow(2, 0, h);
+        let per_h = (cos * valid).mean_dim(1, false, Kind::Float); // [S, H]
+        let weighted = (&per_h * &self.rep_weights).sum_dim_intlist(1, false, Kind::Float);
+        let loss = match self.cfg.encoder.loss_sign {
+            LossSign::AsPrinted => weighted,
+            LossSign::NegativeCosine => -weighted,
+        };
+        (loss, per_h.mean_dim(1, false, Kind::Float).detach())
+    }
+
+    /// `z_t` and the bootstrap latent `z_{t+k}` per seed from the online encoder, no
+    /// gradient, in one encoder pass over `2B` observations per seed.
+    fn td_latents(&self, batch: &Batch) -> (Tensor, Tensor) {
+        let sz = batch.obs.size();
+        let (s, b, od) = (sz[0], sz[1], sz[3]);
+        let idx = batch.bootstrap_index.view([s, b, 1, 1]).expand([s, b, 1, od], false);
+        let boot = batch.obs.gather(2, &idx, false).squeeze_dim(2);
+        let both = Tensor::cat(&[batch.obs.select(2, 0), boot], 1);
+        let z = tch::no_grad(|| self.nets.encoder.forward(&both));
+        (z.narrow(1, 0, b), z.narrow(1, b, b))
+    }
+}
+
+fn set_requires_grad(params: &[Tensor], on: bool) {
+    for p in params {
+        let _ = p.set_requires_grad(on);
+    }
+}

@@ -1,0 +1,174 @@
+//! Several seeds in one process ([`SeedGroup`]): one [`SyncTrainer`] per seed (its own
+//! environments, replay, generators, run directory, evaluations and checkpoints) whose
+//! updates run as one [`SeedBatch`] update over all seeds.
+//!
+//! Per training episode, in the single-seed trainer's order: every seed collects its
+//! episode (and evaluates when due); then the updates its transitions call for run
+//! batched. dm_control episodes have a fixed length, so every seed calls for the same
+//! number and each seed's schedule is exactly its single-seed schedule; where episodes
+//! end early (Gymnasium), a seed whose episodes were longer keeps the updates it is
+//! owed for the next round, so it lags its single-seed schedule by at most one episode.
+//! After the updates each seed's state is written back into its agent, which acts,
+//! evaluates and checkpoints as in a single-seed run, so each run directory is a
+//! single-seed run directory (`iqrl train --resume` continues one seed alone, too).
+//!
+//! A seed whose losses become NaN or infinite is reported and stopped: it collects,
+//! logs and checkpoints no more (its latest checkpoint is its last finite state) and
+//! the other seeds go on. Checkpoints of all seeds are written together, so a group
+//! resumes from one moment: [`SyncTrainer::resume`] of every seed, then
+//! [`SeedGroup::new`].
+
+use std::time::Instant;
+
+use iqrl_common::env::BatchEnv;
+
+use super::{EvalRow, SyncTrainer};
+use crate::agent::UpdateStats;
+use crate::error::{LearnerError, Result};
+use crate::seed_batch::SeedBatch;
+
+/// `S` synchronous trainers whose updates run batched; see the module docs.
+pub struct SeedGroup<E: BatchEnv> {
+    trainers: Vec<SyncTrainer<E>>,
+    batch: SeedBatch,
+    /// Updates each seed is owed by its collected transitions and has not had yet.
+    owed: Vec<u64>,
+    /// Seeds stopped because their losses diverged.
+    diverged: Vec<bool>,
+}
+
+impl<E: BatchEnv> SeedGroup<E> {
+    /// The group of `trainers` (fresh or resumed, one per seed, the same config but for
+    /// the seed, all at the same update count).
+    pub fn new(mut trainers: Vec<SyncTrainer<E>>) -> Result<Self> {
+        if trainers.is_empty() {
+            return Err(LearnerError::SeedBatch("no seeds to train".into()));
+        }
+        let (step, episode) = (trainers[0].env_step, trainers[0].episode);
+        if let Some(t) = trainers.iter().find(|t| t.env_step != step || t.episode != episode) {
+            return Err(LearnerError::SeedBatch(format!(
+                "{} is at env_step {} (episode {}), {} at {step} (episode {episode}): a group \
+                 resumes from checkpoints written together; resume the seeds one by one",
+                t.run.root().display(),
+                t.env_step,
+                t.episode,
+                trainers[0].run.root().display()
+            )));
+        }
+        let mut agents: Vec<&mut crate::agent::Agent> =
+            trainers.iter_mut().map(|t| &mut t.agent).collect();
+        let batch = SeedBatch::from_agents(&mut agents)?;
+        let s = trainers.len();
+        Ok(Self { trainers, batch, owed: vec![0; s], diverged: vec![false; s] })
+    }
+
+    /// The seeds' trainers, in the order given.
+    pub fn trainers(&self) -> &[SyncTrainer<E>] {
+        &self.trainers
+    }
+
+    /// Whether seed `k` (by position) was stopped because its losses diverged.
+    pub fn diverged(&self, k: usize) -> bool {
+        self.diverged[k]
+    }
+
+    fn active(&self, k: usize) -> bool {
+        let t = &self.trainers[k];
+        !self.diverged[k] && t.env_step < t.cfg.train.env_steps
+    }
+
+    /// Trains every seed until `train.env_steps`; returns each seed's evaluations.
+    pub fn run(&mut self) -> Result<Vec<Vec<EvalRow>>> {
+        let t = self.trainers[0].cfg.train.clone();
+        let s = self.trainers.len();
+        while (0..s).any(|k| self.active(k)) {
+            let active: Vec<usize> = (0..s).filter(|&k| self.active(k)).collect();
+            for &k in &active {
+                let tr = &mut self.trainers[k];
+                let transitions = tr.collect_episode()?;
+                tr.evaluated_last = false;
+                if tr.episode.is_multiple_of(t.eval_every_episodes as u64) {
+                    tr.evaluate()?;
+                    tr.evaluated_last = true;
+                }
+                if tr.episode >= t.random_episodes as u64 {
+                    self.owed[k] += (transitions as f64 * t.utd).round() as u64;
+                }
+            }
+            let n = active.iter().map(|&k| self.owed[k]).min().unwrap_or(0);
+            self.update(&active, n)?;
+            let first = &self.trainers[active[0]];
+            first.progress.update(first.env_step, first.agent.updates());
+            if self.trainers[active[0]].cadence.due(first.episode, Instant::now()) {
+                for &k in &active {
+                    if !self.diverged[k] {
+                        self.trainers[k].checkpoint()?;
+                    }
+                }
+            }
+        }
+        let mut all = Vec::with_capacity(s);
+        for k in 0..s {
+            let tr = &mut self.trainers[k];
+            if !self.diverged[k] {
+                if !tr.evaluated_last {
+                    tr.evaluate()?;
+                }
+                tr.checkpoint()?;
+            }
+            all.push(tr.evals.clone());
+        }
+        self.trainers[0].progress.finish();
+        Ok(all)
+    }
+
+    /// `n` batched updates; the `active` seeds' agents take their results (statistics
+    /// logged as a single-seed run logs them), the others' are not written back.
+    fn update(&mut self, active: &[usize], n: u64) -> Result<()> {
+        if n == 0 {
+            return Ok(());
+        }
+        let log_every = self.trainers[0].cfg.system.log_every_updates.max(1);
+        for _ in 0..n {
+            let mut batches = Vec::with_capacity(self.trainers.len());
+            for tr in self.trainers.iter_mut() {
+                batches.push(tr.agent.sample(&tr.replay)?);
+            }
+            let mut stats: Vec<Option<UpdateStats>> =
+                self.batch.update_on(&batches).into_iter().map(Some).collect();
+            for &k in active {
+                let tr = &mut self.trainers[k];
+                let st = stats[k].take().expect("one statistics per seed");
+                let st = st.carrying_actor_loss(tr.last_stats.as_ref());
+                if st.updates.is_multiple_of(log_every) {
+                    tr.log_train(&st)?;
+                }
+                tr.last_stats = Some(st);
+                tr.restored_stats = None;
+            }
+        }
+        for &k in active {
+            self.owed[k] -= n;
+            let tr = &mut self.trainers[k];
+            self.batch.write_back(k, &mut tr.agent)?;
+            tr.evaluated_last = false;
+            let finite = tr.last_stats.as_ref().is_some_and(|s| {
+                [&s.rep_loss, &s.critic_loss]
+                    .iter()
+                    .all(|t| f64::try_from(*t).is_ok_and(f64::is_finite))
+            });
+            if !finite {
+                self.diverged[k] = true;
+                tracing::error!(
+                    seed = tr.cfg.train.seed,
+                    env_step = tr.env_step,
+                    updates = tr.agent.updates(),
+                    run_dir = %tr.run.root().display(),
+                    "this seed's losses are no longer finite: it is stopped (its latest \
+                     checkpoint is its last finite state); the other seeds go on"
+                );
+            }
+        }
+        Ok(())
+    }
+}

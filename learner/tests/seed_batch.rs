@@ -1,0 +1,165 @@
+//! Several seeds in one learner: seed `k` of a [`SeedBatch`] takes the same updates as
+//! agent `k` trained alone (statistics and every weight and optimiser moment, to float
+//! tolerance), and settings the batch does not support are refused by name.
+
+mod support;
+
+use std::collections::HashMap;
+
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign};
+use iqrl_learner::agent::Agent;
+use iqrl_learner::seed_batch::SeedBatch;
+use support::{dims, lock, replay, small_cfg};
+use tch::{Device, Kind, Tensor};
+
+fn with_seed(cfg: &Config, seed: u64) -> Config {
+    let mut c = cfg.clone();
+    c.train.seed = seed;
+    c
+}
+
+/// Every tensor of an agent by `role/name`: weights of every store and Adam moments.
+fn state(agent: &mut Agent) -> HashMap<String, Tensor> {
+    let mut out = HashMap::new();
+    for (role, vs) in agent.stores() {
+        for (n, t) in vs.variables() {
+            out.insert(format!("{role}/{n}"), t.detach().copy());
+        }
+    }
+    for (role, opt) in agent.optimisers_mut() {
+        for (n, t) in opt.state().0 {
+            out.insert(format!("{role}-opt/{n}"), t.copy());
+        }
+    }
+    out
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    f64::try_from((a - b).abs().max()).unwrap()
+}
+
+/// `updates` updates of seeds `seeds` alone and as one batch, from the same weights and
+/// batches and the same smoothing noise: statistics to `1e-4` relative, weights and
+/// moments to `atol`.
+fn batch_equals_singles(cfg: &Config, seeds: &[u64], updates: usize, atol: f64) {
+    let _guard = lock();
+    let r = replay(cfg);
+    let mut singles: Vec<Agent> = seeds
+        .iter()
+        .map(|&s| Agent::new(&with_seed(cfg, s), &dims(), Device::Cpu).unwrap())
+        .collect();
+    let mut members: Vec<Agent> = seeds
+        .iter()
+        .map(|&s| Agent::new(&with_seed(cfg, s), &dims(), Device::Cpu).unwrap())
+        .collect();
+    let mut batch = SeedBatch::from_agents(&mut members.iter_mut().collect::<Vec<_>>()).unwrap();
+    assert_eq!(batch.seeds(), seeds.len());
+    for step in 0..updates {
+        let mut batches = Vec::new();
+        let mut noise = Vec::new();
+        let mut single_stats = Vec::new();
+        for (k, single) in singles.iter_mut().enumerate() {
+            // Each seed samples with its own generator: the member agent's is the
+            // single agent's, so both see the same windows.
+            let b = members[k].sample(&r).unwrap();
+            let own = single.sample(&r).unwrap();
+            assert_eq!(max_abs_diff(&b.obs, &own.obs), 0.0, "seed {k} sampled other windows");
+            let draw_seed = 1000 * step as i64 + k as i64;
+            tch::manual_seed(draw_seed);
+            single_stats.push(single.update_on(&own).values());
+            tch::manual_seed(draw_seed);
+            noise.push(Tensor::randn([cfg.td3.batch_size as i64, 3], (Kind::Float, Device::Cpu)));
+            batches.push(b);
+        }
+        let stats = batch.update_with_noise(&batches, &Tensor::stack(&noise, 0));
+        for (k, (got, want)) in stats.iter().zip(&single_stats).enumerate() {
+            for ((name, x), (_, y)) in got.values().iter().zip(want) {
+                if x.is_nan() && y.is_nan() {
+                    continue;
+                }
+                let tol = 1e-4 * (1.0 + x.abs().max(y.abs()));
+                assert!(
+                    (x - y).abs() <= tol,
+                    "update {step} seed {k}: {name} batched {x} alone {y}"
+                );
+            }
+        }
+    }
+    let mut first: Option<HashMap<String, Tensor>> = None;
+    for (k, single) in singles.iter_mut().enumerate() {
+        batch.write_back(k, &mut members[k]).unwrap();
+        assert_eq!(members[k].updates(), single.updates());
+        let (got, want) = (state(&mut members[k]), state(single));
+        assert_eq!(got.len(), want.len());
+        for (name, w) in &want {
+            let d = max_abs_diff(&got[name], w);
+            assert!(d <= atol, "seed {k}: {name} differs by {d} after {updates} updates");
+        }
+        // The seeds are different agents (their own initialisation and batches).
+        match &first {
+            None => first = Some(want),
+            Some(f) => {
+                let n = "actor/actor.0.linear.weight";
+                assert!(max_abs_diff(&f[n], &want[n]) > 1e-3, "seeds {k} and 0 share weights");
+            }
+        }
+    }
+}
+
+#[test]
+fn seed_k_of_a_batch_takes_the_updates_of_seed_k_alone() {
+    // Four updates: two with the actor step (every second), AdamW's decay on.
+    let mut cfg = small_cfg();
+    cfg.encoder.weight_decay = 0.01;
+    batch_equals_singles(&cfg, &[1, 2, 3], 4, 1e-4);
+}
+
+/// A clipping threshold below the gradients' norms, so that each seed's own norm
+/// decides its scale (one norm over all seeds would scale them alike).
+#[test]
+fn each_seed_clips_its_own_gradient_norm() {
+    let mut cfg = small_cfg();
+    cfg.encoder.grad_clip = 0.05;
+    batch_equals_singles(&cfg, &[4, 5], 3, 1e-4);
+}
+
+#[test]
+fn the_batch_follows_the_settings_that_shape_the_update() {
+    let mut cfg = small_cfg();
+    cfg.encoder.quantize = false;
+    cfg.encoder.loss_sign = LossSign::AsPrinted;
+    cfg.td3.n_step = 3;
+    cfg.td3.actor_q = ActorQ::Mean;
+    cfg.td3.critic_target_update = CriticTargetUpdate::WithActor;
+    batch_equals_singles(&cfg, &[7, 8], 4, 1e-4);
+}
+
+#[test]
+fn unsupported_settings_and_mismatched_agents_are_refused_by_name() {
+    let _guard = lock();
+    let mut cfg = small_cfg();
+    cfg.encoder.reward_head = true;
+    let mut agents: Vec<Agent> = [1, 2]
+        .iter()
+        .map(|&s| Agent::new(&with_seed(&cfg, s), &dims(), Device::Cpu).unwrap())
+        .collect();
+    let err = SeedBatch::from_agents(&mut agents.iter_mut().collect::<Vec<_>>())
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("encoder.reward_head"), "{err}");
+
+    let cfg = small_cfg();
+    let mut other = cfg.clone();
+    other.td3.lr = 1e-3;
+    let mut agents = [
+        Agent::new(&with_seed(&cfg, 1), &dims(), Device::Cpu).unwrap(),
+        Agent::new(&with_seed(&other, 2), &dims(), Device::Cpu).unwrap(),
+    ];
+    let err = SeedBatch::from_agents(&mut agents.iter_mut().collect::<Vec<_>>())
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("seed 2") && err.contains("more than its seed"), "{err}");
+    assert!(SeedBatch::from_agents(&mut []).is_err());
+}

@@ -1,0 +1,97 @@
+//! `iqrl train --seeds`: the real binary as child processes, real dm_control, real files.
+//!
+//! A group of seeds 3 and 4 (tiny networks, cartpole-balance, 6 episodes) writes one
+//! ordinary run directory per seed. Before any update a seed's evaluation row is exactly
+//! the row of a single-seed run with that seed (the same weights, environments and
+//! generators); its `train.csv` has a single-seed run's columns; the two seeds are
+//! different agents. `iqrl train --resume GROUP_DIR` continues every seed, and bad
+//! `--seeds` requests are refused by name.
+
+use std::path::Path;
+use std::process::Command;
+
+mod run_support;
+use run_support::*;
+
+const SETS: &[&str] = &[
+    "train.random_episodes=1",
+    "train.eval_every_episodes=1",
+    "train.eval_episodes=2",
+    "train.checkpoint_every_episodes=2",
+    "system.log_every_updates=25",
+    "system.device=cpu",
+    "system.torch_threads=1",
+];
+
+fn train(args: &[&str], dir: &Path, env_steps: u64) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["train", "--task", "cartpole-balance"])
+        .args(args)
+        .args(["--env-steps", &env_steps.to_string()])
+        .arg("--run-dir")
+        .arg(dir);
+    set_all(&mut cmd, TINY_AGENT, SETS);
+    cmd
+}
+
+fn lines(p: &Path) -> Vec<String> {
+    std::fs::read_to_string(p).unwrap().lines().map(str::to_string).collect()
+}
+
+fn refusal(mut cmd: Command) -> String {
+    let out = cmd.output().expect("iqrl runs");
+    assert!(!out.status.success(), "expected a refusal: {}", String::from_utf8_lossy(&out.stdout));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn each_seed_of_a_group_is_a_single_seed_run_directory_and_the_group_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (group, single) = (tmp.path().join("group"), tmp.path().join("single"));
+    let out = run_ok(&mut train(&["--seeds", "3,4"], &group, 4000));
+    assert!(out.contains("seed 3: final eval") && out.contains("seed 4: final eval"), "{out}");
+    run_ok(&mut train(&["--seed", "3"], &single, 2000));
+
+    let (s3, s4) = (group.join("s3"), group.join("s4"));
+    for (dir, seed) in [(&s3, 3), (&s4, 4)] {
+        let cfg = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+        assert!(cfg.contains(&format!("seed = {seed}")), "{cfg}");
+        assert!(dir.join("checkpoints/latest").is_file(), "{} has no checkpoint", dir.display());
+        // A row per episode plus the final evaluation after the last updates.
+        assert_eq!(row_steps(&dir.join("eval.csv")), vec![1000, 2000, 3000, 4000, 4000]);
+    }
+    // Before the first update, seed 3 of the group is exactly seed 3 alone.
+    let (g, one) = (lines(&s3.join("eval.csv")), lines(&single.join("eval.csv")));
+    assert_eq!(g[..2], one[..2], "header and start-of-training row of seed 3");
+    assert_eq!(lines(&s3.join("train.csv"))[0], lines(&single.join("train.csv"))[0]);
+    // After updates the seeds are different agents.
+    assert_ne!(lines(&s3.join("eval.csv"))[4], lines(&s4.join("eval.csv"))[4]);
+
+    // The group resumes as a whole; only budget, checkpoint and logging keys may change.
+    let mut bad = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    bad.args(["train", "--resume"]).arg(&group).args(["--set", "td3.lr=0.1"]);
+    assert!(refusal(bad).contains("`td3.lr` cannot change on --resume"));
+    let mut resume = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    resume.args(["train", "--resume"]).arg(&group).args(["--env-steps", "6000"]);
+    let out = run_ok(&mut resume);
+    assert!(out.contains("RESUMED group") && out.contains("at env_step 4000"), "{out}");
+    for dir in [&s3, &s4] {
+        let steps = row_steps(&dir.join("eval.csv"));
+        assert_eq!(steps[steps.len() - 3..], [5000, 6000, 6000], "{}", dir.display());
+    }
+}
+
+#[test]
+fn bad_seed_requests_are_refused_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("g");
+    let err = refusal(train(&["--seeds", "1,1"], &dir, 2000));
+    assert!(err.contains("seed 1 twice"), "{err}");
+    let mut cmd = train(&["--seeds", "1,2"], &dir, 2000);
+    cmd.args(["--set", "encoder.reward_head=true"]);
+    let err = refusal(cmd);
+    assert!(err.contains("encoder.reward_head"), "{err}");
+    let err = refusal(train(&["--seeds", "1,2", "--seed", "3"], &dir, 2000));
+    assert!(err.contains("--seed"), "{err}");
+    assert!(!dir.join("s1").exists(), "a refused group leaves no run behind");
+}
