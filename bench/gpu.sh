@@ -59,3 +59,10 @@ for task in walker-walk dog-run; do
     fi
   done
 done
+# Several seeds in one learner (issue target on a GPU: 3x four single-seed processes):
+# 4 and 16 seeds batched against one seed alone and as many single-seed processes.
+for seeds in 4 16; do
+  echo "== walker-walk, $seeds seeds in one batched update (iqrl bench seeds)"
+  timeout 200 "$bin" bench seeds --task walker-walk --device cuda --seeds "$seeds" \
+    --updates 50 --warmup 10 --rounds 2 2>&1 | grep -E '^(task|round|result)|rror'
+done
