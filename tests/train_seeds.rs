@@ -1,10 +1,10 @@
 //! `iqrl train --seeds`: the real binary as child processes, real dm_control, real files.
 //!
-//! A group of seeds 3 and 4 (tiny networks, cartpole-balance, 6 episodes) writes one
-//! ordinary run directory per seed. Before any update a seed's evaluation row is exactly
-//! the row of a single-seed run with that seed (the same weights, environments and
-//! generators); its `train.csv` has a single-seed run's columns; the two seeds are
-//! different agents. `iqrl train --resume GROUP_DIR` continues every seed, and bad
+//! A group of seeds 3 and 4 (tiny networks, cartpole-balance, 4 episodes) writes one
+//! ordinary run directory per seed. Before any update a seed's evaluation rows are
+//! exactly the rows of a single-seed run with that seed (the same weights, environments
+//! and generators); its first logged updates (`train.csv`) equal the single-seed run's to
+//! float tolerance; the two seeds are different agents. `iqrl train --resume GROUP_DIR` continues every seed, and bad
 //! `--seeds` requests are refused by name.
 
 use std::path::Path;
@@ -38,6 +38,20 @@ fn lines(p: &Path) -> Vec<String> {
     std::fs::read_to_string(p).unwrap().lines().map(str::to_string).collect()
 }
 
+/// A CSV file without `wall_s`: the header (as `.0`) then each row's values (`.1`).
+fn csv_rows(csv: &Path) -> Vec<(Vec<String>, Vec<f64>)> {
+    let all = lines(csv);
+    let header: Vec<String> = all[0].split(',').map(str::to_string).collect();
+    let keep: Vec<usize> = (0..header.len()).filter(|&i| header[i] != "wall_s").collect();
+    let names: Vec<String> = keep.iter().map(|&i| header[i].clone()).collect();
+    let mut out = vec![(names.clone(), Vec::new())];
+    for l in &all[1..] {
+        let cells: Vec<&str> = l.split(',').collect();
+        out.push((names.clone(), keep.iter().map(|&i| cells[i].parse().unwrap()).collect()));
+    }
+    out
+}
+
 fn refusal(mut cmd: Command) -> String {
     let out = cmd.output().expect("iqrl runs");
     assert!(!out.status.success(), "expected a refusal: {}", String::from_utf8_lossy(&out.stdout));
@@ -60,10 +74,29 @@ fn each_seed_of_a_group_is_a_single_seed_run_directory_and_the_group_resumes() {
         // A row per episode plus the final evaluation after the last updates.
         assert_eq!(row_steps(&dir.join("eval.csv")), vec![1000, 2000, 3000, 4000, 4000]);
     }
-    // Before the first update, seed 3 of the group is exactly seed 3 alone.
+    // Before the first update, seed 3 of the group is exactly seed 3 alone (the row at
+    // 1000 env steps precedes every update).
     let (g, one) = (lines(&s3.join("eval.csv")), lines(&single.join("eval.csv")));
-    assert_eq!(g[..2], one[..2], "header and start-of-training row of seed 3");
-    assert_eq!(lines(&s3.join("train.csv"))[0], lines(&single.join("train.csv"))[0]);
+    assert_eq!(g[..2], one[..2], "header and the start-of-training row of seed 3");
+    // Its updates are seed 3's updates alone, to float tolerance (the same batches and
+    // random numbers, summed in another order by the batched products): every logged
+    // update of the 500 after the first episode, and the evaluation after them. (The
+    // second episode is collected by policies 1e-5 apart, so its replays differ and the
+    // two runs part from there, as any two float orders do.)
+    let close = |what: &str, names: &[String], a: &[f64], b: &[f64]| {
+        for ((name, x), y) in names.iter().zip(a).zip(b) {
+            let tol = 1e-3 * (1.0 + x.abs().max(y.abs()));
+            assert!((x - y).abs() <= tol, "{what}: {name} group {x} alone {y}");
+        }
+    };
+    let (g, one) = (csv_rows(&s3.join("train.csv")), csv_rows(&single.join("train.csv")));
+    assert_eq!(g[0].0, one[0].0, "train.csv columns");
+    assert_eq!(one.len(), 1 + 1000 / 25, "train rows of the single run");
+    for (i, (a, b)) in g.iter().zip(&one).enumerate().skip(1).take(500 / 25) {
+        close(&format!("train row {i}"), &g[0].0, &a.1, &b.1);
+    }
+    let (g, one) = (csv_rows(&s3.join("eval.csv")), csv_rows(&single.join("eval.csv")));
+    close("eval at 2000 env steps", &g[0].0, &g[2].1, &one[2].1);
     // After updates the seeds are different agents.
     assert_ne!(lines(&s3.join("eval.csv"))[4], lines(&s4.join("eval.csv"))[4]);
 

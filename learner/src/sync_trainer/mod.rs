@@ -87,6 +87,9 @@ pub struct SyncTrainer<E: BatchEnv> {
     started: Instant,
     /// The live progress line (a log line every 30 s when stderr is no terminal).
     progress: Progress,
+    /// libtorch's generators as this trainer's agent left them when it was built or
+    /// restored: where a [`SeedGroup`] starts this seed's own generator.
+    torch_rng: seeds::TorchRng,
 }
 
 impl<E: BatchEnv> SyncTrainer<E> {
@@ -104,6 +107,7 @@ impl<E: BatchEnv> SyncTrainer<E> {
             ));
         }
         let agent = Agent::new(&cfg, &spec, crate::device::device_of(&cfg)?)?;
+        let torch_rng = seeds::TorchRng::capture(agent.device())?;
         let replay = ReplayBuffer::new(
             cfg.td3.buffer_size,
             spec.obs_dim,
@@ -134,6 +138,7 @@ impl<E: BatchEnv> SyncTrainer<E> {
             evals: Vec::new(),
             started: Instant::now(),
             progress,
+            torch_rng,
         })
     }
 

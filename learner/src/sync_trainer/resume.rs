@@ -89,6 +89,7 @@ impl<E: BatchEnv> SyncTrainer<E> {
         }
         let mut me = Self::new(cfg, run, env, eval_env)?;
         let (_, replay) = checkpoint::load(&path, &mut me.agent)?;
+        me.torch_rng = super::seeds::TorchRng::capture(me.agent.device())?;
         me.replay = replay.ok_or_else(|| bad("holds no replay buffer".into()))?;
         me.rng = rng.restore()?;
         me.env_step = state.env_step;

@@ -12,6 +12,12 @@
 //! evaluates and checkpoints as in a single-seed run, so each run directory is a
 //! single-seed run directory (`iqrl train --resume` continues one seed alone, too).
 //!
+//! Each seed has its own libtorch generator ([`TorchRng`], swapped in around everything
+//! the seed draws: its exploration noise, its share of the smoothing noise, its
+//! checkpoint), so seed `k` draws exactly the random numbers it draws alone, and its
+//! first updates equal a single-seed run's to float tolerance (the batched products add
+//! in another order); `tests/train_seeds.rs` checks it.
+//!
 //! A seed whose losses become NaN or infinite is reported and stopped: it collects,
 //! logs and checkpoints no more (its latest checkpoint is its last finite state) and
 //! the other seeds go on. Checkpoints of all seeds are written together, so a group
@@ -20,12 +26,43 @@
 
 use std::time::Instant;
 
+use tch::{Device, Kind, Tensor};
+
 use iqrl_common::env::BatchEnv;
 
 use super::{EvalRow, SyncTrainer};
 use crate::agent::UpdateStats;
 use crate::error::{LearnerError, Result};
 use crate::seed_batch::SeedBatch;
+use crate::torch_ext;
+
+/// The state of libtorch's default generators that an agent draws from: the CPU one and,
+/// for an agent on a GPU, that device's.
+#[derive(Debug, Clone)]
+pub(super) struct TorchRng {
+    cpu: Vec<u8>,
+    cuda: Option<(Device, Vec<u8>)>,
+}
+
+impl TorchRng {
+    /// The generators' state now, for an agent on `device`.
+    pub(super) fn capture(device: Device) -> Result<Self> {
+        let cuda = match device {
+            d @ Device::Cuda(_) => Some((d, torch_ext::rng_state(d)?)),
+            _ => None,
+        };
+        Ok(Self { cpu: torch_ext::rng_state(Device::Cpu)?, cuda })
+    }
+
+    /// Puts this state into the generators.
+    fn install(&self) -> Result<()> {
+        torch_ext::set_rng_state(Device::Cpu, &self.cpu)?;
+        if let Some((d, s)) = &self.cuda {
+            torch_ext::set_rng_state(*d, s)?;
+        }
+        Ok(())
+    }
+}
 
 /// `S` synchronous trainers whose updates run batched; see the module docs.
 pub struct SeedGroup<E: BatchEnv> {
@@ -35,6 +72,8 @@ pub struct SeedGroup<E: BatchEnv> {
     owed: Vec<u64>,
     /// Seeds stopped because their losses diverged.
     diverged: Vec<bool>,
+    /// Each seed's own libtorch generators, between its uses.
+    rngs: Vec<TorchRng>,
 }
 
 impl<E: BatchEnv> SeedGroup<E> {
@@ -59,7 +98,8 @@ impl<E: BatchEnv> SeedGroup<E> {
             trainers.iter_mut().map(|t| &mut t.agent).collect();
         let batch = SeedBatch::from_agents(&mut agents)?;
         let s = trainers.len();
-        Ok(Self { trainers, batch, owed: vec![0; s], diverged: vec![false; s] })
+        let rngs = trainers.iter().map(|t| t.torch_rng.clone()).collect();
+        Ok(Self { trainers, batch, owed: vec![0; s], diverged: vec![false; s], rngs })
     }
 
     /// The seeds' trainers, in the order given.
@@ -70,6 +110,18 @@ impl<E: BatchEnv> SeedGroup<E> {
     /// Whether seed `k` (by position) was stopped because its losses diverged.
     pub fn diverged(&self, k: usize) -> bool {
         self.diverged[k]
+    }
+
+    /// Runs `f` on seed `k`'s trainer with seed `k`'s generators in libtorch.
+    fn with_rng<T>(
+        &mut self,
+        k: usize,
+        f: impl FnOnce(&mut SyncTrainer<E>) -> Result<T>,
+    ) -> Result<T> {
+        self.rngs[k].install()?;
+        let out = f(&mut self.trainers[k]);
+        self.rngs[k] = TorchRng::capture(self.batch.device())?;
+        out
     }
 
     fn active(&self, k: usize) -> bool {
@@ -84,14 +136,16 @@ impl<E: BatchEnv> SeedGroup<E> {
         while (0..s).any(|k| self.active(k)) {
             let active: Vec<usize> = (0..s).filter(|&k| self.active(k)).collect();
             for &k in &active {
-                let tr = &mut self.trainers[k];
-                let transitions = tr.collect_episode()?;
-                tr.evaluated_last = false;
-                if tr.episode.is_multiple_of(t.eval_every_episodes as u64) {
-                    tr.evaluate()?;
-                    tr.evaluated_last = true;
-                }
-                if tr.episode >= t.random_episodes as u64 {
+                let transitions = self.with_rng(k, |tr| {
+                    let transitions = tr.collect_episode()?;
+                    tr.evaluated_last = false;
+                    if tr.episode.is_multiple_of(t.eval_every_episodes as u64) {
+                        tr.evaluate()?;
+                        tr.evaluated_last = true;
+                    }
+                    Ok(transitions)
+                })?;
+                if self.trainers[k].episode >= t.random_episodes as u64 {
                     self.owed[k] += (transitions as f64 * t.utd).round() as u64;
                 }
             }
@@ -102,21 +156,22 @@ impl<E: BatchEnv> SeedGroup<E> {
             if self.trainers[active[0]].cadence.due(first.episode, Instant::now()) {
                 for &k in &active {
                     if !self.diverged[k] {
-                        self.trainers[k].checkpoint()?;
+                        self.with_rng(k, |tr| tr.checkpoint())?;
                     }
                 }
             }
         }
         let mut all = Vec::with_capacity(s);
         for k in 0..s {
-            let tr = &mut self.trainers[k];
             if !self.diverged[k] {
-                if !tr.evaluated_last {
-                    tr.evaluate()?;
-                }
-                tr.checkpoint()?;
+                self.with_rng(k, |tr| {
+                    if !tr.evaluated_last {
+                        tr.evaluate()?;
+                    }
+                    tr.checkpoint()
+                })?;
             }
-            all.push(tr.evals.clone());
+            all.push(self.trainers[k].evals.clone());
         }
         self.trainers[0].progress.finish();
         Ok(all)
@@ -131,11 +186,20 @@ impl<E: BatchEnv> SeedGroup<E> {
         let log_every = self.trainers[0].cfg.system.log_every_updates.max(1);
         for _ in 0..n {
             let mut batches = Vec::with_capacity(self.trainers.len());
-            for tr in self.trainers.iter_mut() {
-                batches.push(tr.agent.sample(&tr.replay)?);
+            let mut noise = Vec::with_capacity(self.trainers.len());
+            for k in 0..self.trainers.len() {
+                let b = {
+                    let tr = &mut self.trainers[k];
+                    tr.agent.sample(&tr.replay)?
+                };
+                // What the single-seed update draws first: standard normal [B, act].
+                let shape = [b.action.size()[0], b.action.size()[2]];
+                let device = self.batch.device();
+                noise.push(self.with_rng(k, |_| Ok(Tensor::randn(shape, (Kind::Float, device))))?);
+                batches.push(b);
             }
-            let mut stats: Vec<Option<UpdateStats>> =
-                self.batch.update_on(&batches).into_iter().map(Some).collect();
+            let stats = self.batch.update_with_noise(&batches, &Tensor::stack(&noise, 0));
+            let mut stats: Vec<Option<UpdateStats>> = stats.into_iter().map(Some).collect();
             for &k in active {
                 let tr = &mut self.trainers[k];
                 let st = stats[k].take().expect("one statistics per seed");
