@@ -28,15 +28,7 @@ const LEARN_THRESHOLD: f64 = 450.0;
 const MAX_GAP: f64 = 150.0;
 const ENV_STEPS: u64 = 16_000;
 
-const SETS: &[&str] = &[
-    "train.random_episodes=2",
-    "train.eval_every_episodes=2",
-    "train.eval_episodes=5",
-    "td3.n_step=3",
-    "explore.decay_episodes=10",
-    "train.checkpoint_every_episodes=0",
-    "system.device=cpu",
-];
+const SETS: &[&str] = CARTPOLE_LEARNING;
 
 fn train(args: &[&str], dir: &Path) {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));

@@ -26,15 +26,7 @@ use run_support::*;
 /// Eval return the learning test asks for (see the module docs).
 const LEARN_THRESHOLD: f64 = 500.0;
 
-const SMALL: &[&str] = &[
-    "train.random_episodes=2",
-    "train.eval_every_episodes=2",
-    "train.eval_episodes=5",
-    "td3.n_step=3",
-    "explore.decay_episodes=10",
-    "train.checkpoint_every_episodes=0",
-    "system.device=cpu",
-];
+const SMALL: &[&str] = CARTPOLE_LEARNING;
 
 const TINY: &[&str] = &[
     "train.random_episodes=1",

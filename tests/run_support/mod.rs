@@ -26,6 +26,19 @@ pub const SMALL_AGENT: &[&str] = &[
     "td3.batch_size=128",
 ];
 
+/// The settings the cartpole-balance learning tests train [`SMALL_AGENT`] with: 2 random
+/// episodes, an evaluation of 5 episodes every 2, n-step 3, exploration decaying over 10
+/// episodes, no periodic checkpoints, CPU.
+pub const CARTPOLE_LEARNING: &[&str] = &[
+    "train.random_episodes=2",
+    "train.eval_every_episodes=2",
+    "train.eval_episodes=5",
+    "td3.n_step=3",
+    "explore.decay_episodes=10",
+    "train.checkpoint_every_episodes=0",
+    "system.device=cpu",
+];
+
 /// `--set` for each of `agent`, then each of `sets` (a later one wins).
 pub fn set_all(cmd: &mut std::process::Command, agent: &[&str], sets: &[&str]) {
     for s in agent.iter().chain(sets) {
