@@ -75,13 +75,7 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
     let precisions: Vec<Precision> =
         a.precision.iter().map(|n| parse_precision(n)).collect::<anyhow::Result<_>>()?;
     for (i, t) in tasks.into_iter().enumerate() {
-        let mut flags = a.config.clone();
-        flags.task = Some(t.clone());
-        let extra = [iqrl_common::config::Override {
-            key: "system.device".into(),
-            value: toml::Value::String(a.device.clone()),
-        }];
-        let cfg = flags.resolve(&extra)?;
+        let cfg = super::config_on(&a.config, &t, &a.device)?;
         if i == 0 {
             // As in a run: `system.torch_threads` (0: libtorch's default), the peer alike.
             if cfg.system.torch_threads > 0 {

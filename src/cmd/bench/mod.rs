@@ -8,6 +8,8 @@ mod seeds;
 
 use clap::Subcommand;
 
+use super::ConfigFlags;
+
 /// The benchmarks.
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -32,4 +34,20 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Ingest(a) => ingest::run(a),
         BenchCommand::Seeds(a) => seeds::run(a),
     }
+}
+
+/// The config of `flags` for `task`, with `system.device` set to `device` (the bench's
+/// `--device`, applied last).
+fn config_on(
+    flags: &ConfigFlags,
+    task: &str,
+    device: &str,
+) -> anyhow::Result<iqrl_common::config::Config> {
+    let mut flags = flags.clone();
+    flags.task = Some(task.to_string());
+    let extra = [iqrl_common::config::Override {
+        key: "system.device".into(),
+        value: toml::Value::String(device.to_string()),
+    }];
+    flags.resolve(&extra)
 }

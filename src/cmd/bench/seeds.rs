@@ -51,13 +51,7 @@ pub fn run(a: BenchSeedsArgs) -> anyhow::Result<()> {
         bail!("--seeds must be at least 1");
     }
     let task = a.config.task.clone().unwrap_or_else(|| "walker-walk".into());
-    let mut flags = a.config.clone();
-    flags.task = Some(task.clone());
-    let extra = [iqrl_common::config::Override {
-        key: "system.device".into(),
-        value: toml::Value::String(a.device.clone()),
-    }];
-    let cfg = flags.resolve(&extra)?;
+    let cfg = super::config_on(&a.config, &task, &a.device)?;
     if let Some(why) = iqrl_learner::seed_batch::unsupported(&cfg) {
         bail!("{why}");
     }
