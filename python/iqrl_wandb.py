@@ -19,6 +19,10 @@ What it logs:
 - each ``.mp4``/``.gif`` under the run directory (``iqrl eval --video``) as
   ``video/<name>``, again when the file changes.
 
+Names: the W&B run is named after the run directory and grouped by task; a seed's run
+``GROUP/s<seed>/`` of ``--seeds`` is named ``GROUP/s<seed>`` and grouped by ``GROUP``,
+so W&B draws a group's seeds together.
+
 Resuming: the W&B run id, the rows logged per file and the next W&B step live in
 ``RUN_DIR/wandb.json``. A resumed run (``iqrl train --resume``, ``iqrl learner
 --resume``) continues the same W&B run (``resume="allow"``, same id) and logs only the
@@ -227,6 +231,13 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+
+def seed_of_group(run_dir):
+    """Whether ``run_dir`` is the run ``s<seed>/`` of a group of seeds (``--seeds``): the
+    group's directory has no run of its own."""
+    return re.fullmatch(r"s[0-9]+", run_dir.name) is not None and not (
+        run_dir.parent / "config.toml").exists()
+
 def main(argv):
     args = parse_args(argv)
     # The ready line goes to the real stdout; anything else printed goes to stderr.
@@ -270,9 +281,13 @@ def main(argv):
     host = os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai")
     mode = os.environ.get("WANDB_MODE") or ("online" if logged_in(host) else "offline")
     cfg = tomllib.loads(cfg_path.read_text())
+    name, group = run_dir.name, cfg.get("train", {}).get("task")
+    if seed_of_group(run_dir):
+        # One seed of `--seeds`: the group's directory names the W&B group.
+        name, group = f"{run_dir.parent.name}/{run_dir.name}", run_dir.parent.name
     run = wandb.init(
         project=args.project, entity=args.entity, id=state.d["id"], resume="allow",
-        name=run_dir.name, group=cfg.get("train", {}).get("task"), mode=mode,
+        name=name, group=group, mode=mode,
         dir=os.environ.get("WANDB_DIR") or str(run_dir),
         settings=wandb.Settings(console="off", x_disable_stats=True, disable_git=True,
                                 save_code=False, x_save_requirements=False))

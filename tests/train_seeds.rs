@@ -121,9 +121,9 @@ fn bad_seed_requests_are_refused_by_name() {
     let err = refusal(train(&["--seeds", "1,1"], &dir, 2000));
     assert!(err.contains("seed 1 twice"), "{err}");
     let mut cmd = train(&["--seeds", "1,2"], &dir, 2000);
-    cmd.args(["--set", "encoder.reward_head=true"]);
+    cmd.args(["--set", "encoder.enabled=false"]);
     let err = refusal(cmd);
-    assert!(err.contains("encoder.reward_head"), "{err}");
+    assert!(err.contains("encoder.enabled = false"), "{err}");
     let err = refusal(train(&["--seeds", "1,2", "--seed", "3"], &dir, 2000));
     assert!(err.contains("--seed"), "{err}");
     assert!(!dir.join("s1").exists(), "a refused group leaves no run behind");

@@ -288,6 +288,33 @@ fn iqrl_local_logs_through_its_learner() {
     assert_steps_unique(&runs);
 }
 
+/// `iqrl train --seeds --wandb`: each seed is a W&B run of its own, named after its
+/// group and grouped by it, holding that seed's rows.
+#[test]
+fn each_seed_of_a_group_is_its_own_wandb_run_in_the_group() {
+    let tmp = tempfile::tempdir().unwrap();
+    let group = tmp.path().join("grp");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    cmd.args(["train", "--task", "cartpole-balance", "--seeds", "1,2", "--wandb"])
+        .args(["--env-steps", "2000", "--run-dir"])
+        .arg(&group);
+    set_all(&mut cmd, TINY_AGENT, SETS);
+    isolate(&mut cmd, tmp.path());
+    run_ok(cmd.env("WANDB_MODE", "offline"));
+    for seed in [1, 2] {
+        let dir = group.join(format!("s{seed}"));
+        let runs = offline_runs(&dir.join("wandb"));
+        assert_eq!(runs.len(), 1, "seed {seed}: {runs:?}");
+        assert_eq!(runs[0]["id"], wandb_state(&dir)["id"]);
+        assert_eq!(runs[0]["name"], format!("grp/s{seed}"));
+        assert_eq!(runs[0]["group"], "grp");
+        assert_eq!(runs[0]["config"]["train"]["seed"], seed);
+        assert_eq!(runs[0]["exit_code"], 0);
+        assert_logged_once(&runs, &dir.join("eval.csv"), LogKind::Eval);
+        assert_logged_once(&runs, &dir.join("train.csv"), LogKind::Train);
+    }
+}
+
 #[test]
 fn without_python_or_the_wandb_package_wandb_is_refused_with_what_to_install() {
     let tmp = tempfile::tempdir().unwrap();

@@ -150,6 +150,28 @@ impl RunDir {
     }
 }
 
+/// Whether `dir` is the directory of a group of seeds (`iqrl train --seeds`, `iqrl
+/// learner --seeds`): no run of its own, run directories `s<seed>/` in it.
+pub fn is_group(dir: &Path) -> bool {
+    !dir.join("config.toml").exists() && !group_seed_dirs(dir).is_empty()
+}
+
+/// The seeds' run directories `s<seed>/` of a group directory, in seed order (empty
+/// when `dir` holds none or cannot be read).
+pub fn group_seed_dirs(dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut dirs: Vec<(u64, PathBuf)> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("config.toml").is_file())
+        .filter_map(|p| {
+            let seed = p.file_name()?.to_str()?.strip_prefix('s')?.parse().ok()?;
+            Some((seed, p))
+        })
+        .collect();
+    dirs.sort();
+    dirs.into_iter().map(|(_, p)| p).collect()
+}
+
 /// A task name as one path component: `gym:Hopper-v5` is `gym-Hopper-v5`,
 /// `py:/home/me/env.py:make` is `py-home-me-env.py-make` (no colons, no slashes).
 pub fn dir_name(task: &str) -> String {

@@ -6,11 +6,11 @@ mod support;
 
 use std::collections::HashMap;
 
-use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign};
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign, TargetEncoder};
 use iqrl_learner::agent::Agent;
-use iqrl_learner::seed_batch::SeedBatch;
+use iqrl_learner::seed_batch::{SeedBatch, SeedDraws};
 use support::{dims, lock, replay, small_cfg};
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 fn with_seed(cfg: &Config, seed: u64) -> Config {
     let mut c = cfg.clone();
@@ -56,7 +56,7 @@ fn batch_equals_singles(cfg: &Config, seeds: &[u64], updates: usize, atol: f64) 
     assert_eq!(batch.seeds(), seeds.len());
     for step in 0..updates {
         let mut batches = Vec::new();
-        let mut noise = Vec::new();
+        let mut draws = Vec::new();
         let mut single_stats = Vec::new();
         for (k, single) in singles.iter_mut().enumerate() {
             // Each seed samples with its own generator: the member agent's is the
@@ -67,11 +67,13 @@ fn batch_equals_singles(cfg: &Config, seeds: &[u64], updates: usize, atol: f64) 
             let draw_seed = 1000 * step as i64 + k as i64;
             tch::manual_seed(draw_seed);
             single_stats.push(single.update_on(&own).values());
+            // The same generator state: the batch draws what the single agent drew
+            // (noise, then any critic subsets), in its order.
             tch::manual_seed(draw_seed);
-            noise.push(Tensor::randn([cfg.td3.batch_size as i64, 3], (Kind::Float, Device::Cpu)));
+            draws.push(batch.draw(&b));
             batches.push(b);
         }
-        let stats = batch.update_with_noise(&batches, &Tensor::stack(&noise, 0));
+        let stats = batch.update_with_draws(&batches, &SeedDraws::stack(&draws));
         for (k, (got, want)) in stats.iter().zip(&single_stats).enumerate() {
             for ((name, x), (_, y)) in got.values().iter().zip(want) {
                 if x.is_nan() && y.is_nan() {
@@ -134,11 +136,49 @@ fn the_batch_follows_the_settings_that_shape_the_update() {
     batch_equals_singles(&cfg, &[7, 8], 4, 1e-4);
 }
 
+/// The newest authors' ensemble: 5 critics, the target's min over a random 2 and the
+/// actor's mean over another random 2, drawn afresh per seed and update.
+#[test]
+fn each_seed_draws_its_own_critic_subsets() {
+    let mut cfg = small_cfg();
+    cfg.td3.num_critics = 5;
+    cfg.td3.critic_subset = 2;
+    cfg.td3.actor_q = ActorQ::Mean;
+    batch_equals_singles(&cfg, &[9, 10], 4, 1e-4);
+}
+
+/// The reward-prediction term (Fig. 9's ablation) and the projection head with its
+/// EMA copy (the authors' fish settings), together.
+#[test]
+fn the_reward_and_projection_heads_train_per_seed() {
+    let mut cfg = small_cfg();
+    cfg.encoder.reward_head = true;
+    cfg.encoder.projection_head = true;
+    batch_equals_singles(&cfg, &[13, 14], 4, 1e-4);
+}
+
+/// The projection head under the stop-gradient target: the online head on both sides.
+#[test]
+fn the_projection_head_under_the_stop_gradient_target() {
+    let mut cfg = small_cfg();
+    cfg.encoder.projection_head = true;
+    cfg.encoder.target = TargetEncoder::StopGrad;
+    batch_equals_singles(&cfg, &[15, 16], 3, 1e-4);
+}
+
+/// Fig. 8's ablation: the online encoder under stop-gradient as the target, no EMA.
+#[test]
+fn the_stop_gradient_target_is_the_online_encoder() {
+    let mut cfg = small_cfg();
+    cfg.encoder.target = TargetEncoder::StopGrad;
+    batch_equals_singles(&cfg, &[11, 12], 3, 1e-4);
+}
+
 #[test]
 fn unsupported_settings_and_mismatched_agents_are_refused_by_name() {
     let _guard = lock();
     let mut cfg = small_cfg();
-    cfg.encoder.reward_head = true;
+    cfg.encoder.enabled = false;
     let mut agents: Vec<Agent> = [1, 2]
         .iter()
         .map(|&s| Agent::new(&with_seed(&cfg, s), &dims(), Device::Cpu).unwrap())
@@ -147,7 +187,7 @@ fn unsupported_settings_and_mismatched_agents_are_refused_by_name() {
         .err()
         .expect("refused")
         .to_string();
-    assert!(err.contains("encoder.reward_head"), "{err}");
+    assert!(err.contains("encoder.enabled = false"), "{err}");
 
     let cfg = small_cfg();
     let mut other = cfg.clone();

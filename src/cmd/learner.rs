@@ -4,6 +4,10 @@
 //! spent or SIGINT/SIGTERM; either way the learner loop writes a final checkpoint and
 //! the streams close. Needs no Python: the task's sizes come from the static table
 //! ([`TaskSpec::of`]).
+//!
+//! `--seeds 1,2,3` serves several seeds in one process, their updates batched (`seeds`).
+
+mod seeds;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -32,6 +36,17 @@ pub struct LearnerArgs {
     /// Run seed (same as `--set train.seed=S`).
     #[arg(long, conflicts_with = "resume")]
     pub seed: Option<u64>,
+    /// Serve these seeds in one process, their updates batched over the seeds (e.g.
+    /// `--seeds 1,2,3`): seed k listens on the --listen port + k (all on free ports with
+    /// port 0; --addr-file gets one `SEED ADDR` line each) and writes the run directory
+    /// `s<seed>/` under the group's directory (`--run-dir`, or
+    /// `runs/<task>-seeds1-2-3-<time>/`). `--resume GROUP_DIR` continues a group.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        conflicts_with_all = ["seed", "resume", "metrics_listen", "health_listen"]
+    )]
+    pub seeds: Vec<u64>,
     /// Environment steps to train for (same as `--set train.env_steps=N`; with
     /// `--resume`, a larger budget continues the run).
     #[arg(long)]
@@ -119,6 +134,9 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
          loopback, or pass --allow-plaintext-token on a network you trust",
         a.listen
     );
+    if !a.seeds.is_empty() || a.resume.as_deref().is_some_and(iqrl_common::rundir::is_group) {
+        return seeds::run(&a);
+    }
     // Bound first, so that a taken port fails before anything else happens.
     let metrics = bind_metrics(a.metrics_listen.as_deref().copied())?;
     let mut flags = a.distributed_overrides();
@@ -140,22 +158,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     let spec = TaskSpec::of_config(&cfg)?;
     let (backend, state) = AgentBackend::open(&cfg, &spec, &run, resumed)?;
     let wandb = a.wandb.then(|| crate::wandb::Sidecar::start(&run)).transpose()?;
-    let security = Security {
-        token: read_token(a.token_file.as_deref())?,
-        tls: match (&a.tls_cert, &a.tls_key) {
-            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
-            _ => None,
-        },
-        health_port: match a.health_listen {
-            Some(addr) => {
-                let l = std::net::TcpListener::bind(addr)
-                    .with_context(|| format!("binding the health port {addr}"))?;
-                tracing::info!(addr = %l.local_addr()?, "health service alone, plain text");
-                Some(std::sync::Arc::new(l))
-            }
-            None => None,
-        },
-    };
+    let security = security(&a)?;
     let d = &cfg.distributed;
     tracing::info!(
         run = %run.root().display(), task = %cfg.train.task, resumed,
@@ -187,6 +190,26 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     });
     rt.shutdown_timeout(std::time::Duration::from_secs(2));
     crate::wandb::finish(wandb, served)
+}
+
+/// Token, TLS and the health-only port of the flags.
+fn security(a: &LearnerArgs) -> anyhow::Result<Security> {
+    Ok(Security {
+        token: read_token(a.token_file.as_deref())?,
+        tls: match (&a.tls_cert, &a.tls_key) {
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+            _ => None,
+        },
+        health_port: match a.health_listen {
+            Some(addr) => {
+                let l = std::net::TcpListener::bind(addr)
+                    .with_context(|| format!("binding the health port {addr}"))?;
+                tracing::info!(addr = %l.local_addr()?, "health service alone, plain text");
+                Some(std::sync::Arc::new(l))
+            }
+            None => None,
+        },
+    })
 }
 
 /// The run's stored config with the flags given on `--resume` applied; each flag that

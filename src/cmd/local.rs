@@ -8,6 +8,11 @@
 //! (README, "Distributed mode", gives the time; `tests/distributed_parity.rs` asserts the
 //! rise). The run directory is `runs/<task>-local-<YYYYmmdd-HHMMSS>/` (UTC) unless
 //! `--run-dir` names one.
+//!
+//! With `--seeds 1,2,3` the learner serves the seeds in one process (`iqrl learner
+//! --seeds`, updates batched over the seeds), each seed on its own port with its own
+//! `--actors` train actors and evaluator, and the run directory is a group directory
+//! holding `s<seed>/` (default `runs/<task>-local-seeds1-2-3-<time>/`).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -52,6 +57,10 @@ pub struct LocalArgs {
     /// Run seed (same as `--set train.seed=S`).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Train these seeds in one learner process, their updates batched (e.g. `--seeds
+    /// 1,2,3`); every seed gets `--actors` train actors and its own evaluator.
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["seed", "metrics_listen"])]
+    pub seeds: Vec<u64>,
     /// Env-step budget (default: 40000 for the default task, else train.env_steps).
     #[arg(long)]
     pub env_steps: Option<u64>,
@@ -102,7 +111,13 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
         None => {
             let stamp = iqrl_common::rundir::utc_stamp(std::time::SystemTime::now());
             let name = iqrl_common::rundir::dir_name(&task);
-            PathBuf::from("runs").join(format!("{name}-local-{stamp}"))
+            let seeds = if a.seeds.is_empty() {
+                String::new()
+            } else {
+                let s: Vec<String> = a.seeds.iter().map(u64::to_string).collect();
+                format!("-seeds{}", s.join("-"))
+            };
+            PathBuf::from("runs").join(format!("{name}-local{seeds}-{stamp}"))
         }
     };
     let logs = run_dir.join("logs");
@@ -119,6 +134,10 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = a.seed {
         learner_cmd.args(["--seed", &s.to_string()]);
+    }
+    if !a.seeds.is_empty() {
+        let s: Vec<String> = a.seeds.iter().map(u64::to_string).collect();
+        learner_cmd.args(["--seeds", &s.join(",")]);
     }
     if let Some(c) = &a.config {
         learner_cmd.arg("--config").arg(c);
@@ -137,26 +156,28 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     super::signals::watch(stop.clone()).context("installing SIGINT/SIGTERM")?;
     let mut procs = vec![spawn("learner", learner_cmd, &logs)?];
-    let addr = wait_for_addr(&addr_file, &mut procs[0], &stop)?;
-    let url = format!("http://{addr}");
-    println!(
-        "learner listening on {url}; starting {} actor(s) and {} evaluator",
-        a.actors,
-        if a.no_eval { 0 } else { 1 }
-    );
-    for i in 0..a.actors {
-        let mut c = Command::new(&exe);
-        c.args(["actor", "--learner", &url, "--role", "train", "--envs", &a.envs.to_string()]);
-        procs.push(spawn(&format!("actor-{i}"), c, &logs)?);
-    }
-    if !a.no_eval {
-        let mut c = Command::new(&exe);
-        c.args(["actor", "--learner", &url, "--role", "eval"]);
-        procs.push(spawn("eval", c, &logs)?);
+    let addrs = wait_for_addr(&addr_file, &mut procs[0], &stop)?;
+    let members = members(&a.seeds, &run_dir, &addrs)?;
+    for m in &members {
+        let url = format!("http://{}", m.addr);
+        println!(
+            "{}learner listening on {url}; starting {} actor(s) and {} evaluator",
+            m.label,
+            a.actors,
+            if a.no_eval { 0 } else { 1 }
+        );
+        for i in 0..a.actors {
+            let mut c = Command::new(&exe);
+            c.args(["actor", "--learner", &url, "--role", "train", "--envs", &a.envs.to_string()]);
+            procs.push(spawn(&format!("{}{i}", m.actor_prefix), c, &logs)?);
+        }
+        if !a.no_eval {
+            let mut c = Command::new(&exe);
+            c.args(["actor", "--learner", &url, "--role", "eval"]);
+            procs.push(spawn(&m.eval_name, c, &logs)?);
+        }
     }
 
-    let status_path = run_dir.join("status.json");
-    let eval_csv = run_dir.join("eval.csv");
     let started = Instant::now();
     let mut last_print = Instant::now() - Duration::from_secs(a.progress_every);
     let mut learner_exit = None;
@@ -181,11 +202,19 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
             }
         }
         if learner_exit.is_none() && gave_up.is_none() && !signalled {
-            let exits = actor_exits(&mut procs)?;
-            let done = read_status(&status_path)["done"].as_bool().unwrap_or(false);
-            actors_gone = match (exits.is_empty(), done) {
-                (false, false) => actors_gone.or(Some(Instant::now())),
-                _ => None,
+            // A member (seed) whose train actors have all exited before it is done.
+            let mut exits = Vec::new();
+            for m in &members {
+                let e = actor_exits(&mut procs, &m.actor_prefix)?;
+                let done = read_status(&m.status)["done"].as_bool().unwrap_or(false);
+                if !e.is_empty() && !done {
+                    exits = e;
+                    break;
+                }
+            }
+            actors_gone = match exits.is_empty() {
+                false => actors_gone.or(Some(Instant::now())),
+                true => None,
             };
             // The learner says `done` within a second of the actors' last chunk: give it
             // a few before calling their exit a failure.
@@ -205,7 +234,10 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
         }
         if last_print.elapsed() >= Duration::from_secs(a.progress_every) {
             last_print = Instant::now();
-            println!("{}", progress_line(&status_path, &eval_csv, env_steps, started.elapsed()));
+            for m in &members {
+                let line = progress_line(&m.status, &m.eval_csv, env_steps, started.elapsed());
+                println!("{}{line}", m.label);
+            }
         }
         if let Some((st, at)) = learner_exit {
             let all_done = procs.iter_mut().all(|p| matches!(p.child.try_wait(), Ok(Some(_))));
@@ -225,10 +257,10 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
                         let _ = p.child.wait();
                     }
                 }
-                println!(
-                    "{}",
-                    progress_line(&status_path, &eval_csv, env_steps, started.elapsed())
-                );
+                for m in &members {
+                    let line = progress_line(&m.status, &m.eval_csv, env_steps, started.elapsed());
+                    println!("{}{line}", m.label);
+                }
                 if let Some(why) = gave_up {
                     anyhow::bail!(why);
                 }
@@ -285,10 +317,61 @@ fn wait_for_addr(file: &Path, learner: &mut Proc, stop: &AtomicBool) -> anyhow::
     }
 }
 
-/// `name (exit status)` of every train actor when all have exited; empty otherwise.
-fn actor_exits(procs: &mut [Proc]) -> anyhow::Result<Vec<String>> {
+/// One learner of the run (one seed of `--seeds`), and where its actors and files are.
+struct Member {
+    /// Printed before its progress lines (`seed 2: `; empty for a single seed).
+    label: String,
+    addr: String,
+    /// Its train actors are named this plus their index (`actor-s2-0`).
+    actor_prefix: String,
+    /// Its evaluator's name (`eval-s2`).
+    eval_name: String,
+    status: PathBuf,
+    eval_csv: PathBuf,
+}
+
+/// The run's learners from the learner's address file: one address, or with `seeds` one
+/// `SEED ADDR` line per seed.
+fn members(seeds: &[u64], run_dir: &Path, addrs: &str) -> anyhow::Result<Vec<Member>> {
+    if seeds.is_empty() {
+        return Ok(vec![Member {
+            label: String::new(),
+            addr: addrs.trim().to_string(),
+            actor_prefix: "actor-".into(),
+            eval_name: "eval".into(),
+            status: run_dir.join("status.json"),
+            eval_csv: run_dir.join("eval.csv"),
+        }]);
+    }
+    let mut out = Vec::new();
+    for line in addrs.lines().filter(|l| !l.trim().is_empty()) {
+        let (seed, addr) = line
+            .split_once(' ')
+            .with_context(|| format!("the learner's address file: `{line}` is not `SEED ADDR`"))?;
+        let dir = run_dir.join(format!("s{seed}"));
+        out.push(Member {
+            label: format!("seed {seed}: "),
+            addr: addr.trim().to_string(),
+            actor_prefix: format!("actor-s{seed}-"),
+            eval_name: format!("eval-s{seed}"),
+            status: dir.join("status.json"),
+            eval_csv: dir.join("eval.csv"),
+        });
+    }
+    anyhow::ensure!(
+        out.len() == seeds.len(),
+        "the learner's address file names {} seeds, not {}",
+        out.len(),
+        seeds.len()
+    );
+    Ok(out)
+}
+
+/// `name (exit status)` of every train actor named `prefix<i>` when all have exited;
+/// empty otherwise.
+fn actor_exits(procs: &mut [Proc], prefix: &str) -> anyhow::Result<Vec<String>> {
     let mut exits = Vec::new();
-    for p in procs.iter_mut().filter(|p| p.name.starts_with("actor-")) {
+    for p in procs.iter_mut().filter(|p| p.name.starts_with(prefix)) {
         match p.child.try_wait()? {
             Some(st) => exits.push(format!("{}: {st}", p.name)),
             None => return Ok(Vec::new()),

@@ -42,7 +42,7 @@ pub struct TrainArgs {
     /// Train these seeds in one process, their updates batched over the seeds (e.g.
     /// `--seeds 1,2,3`); each seed gets its own run directory `s<seed>/` under the
     /// group's directory (`--run-dir`, or `runs/<task>-seeds1-2-3-<time>/`).
-    #[arg(long, value_delimiter = ',', conflicts_with_all = ["seed", "resume", "wandb"])]
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["seed", "resume"])]
     seeds: Vec<u64>,
     /// Environment steps to train for (same as `--set train.env_steps=N`).
     #[arg(long)]
@@ -85,7 +85,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         }
         let mut overrides = a.config.set.clone();
         overrides.extend(extra);
-        return seeds::run_resume(dir, &overrides);
+        return seeds::run_resume(dir, &overrides, a.wandb);
     }
     let (cfg, run) = match &a.resume {
         Some(dir) => {

@@ -1,7 +1,7 @@
 """Reads back the offline W&B runs under a directory, for tests/wandb_offline.rs.
 
 Prints one JSON list, the runs in order of their start time, each
-``{"id", "dir", "start", "config", "history", "exit_code"}``: the config as the run
+``{"id", "name", "group", "dir", "start", "config", "history", "exit_code"}``: the config as the run
 holds it after every update (top-level keys, values decoded), each history row as a
 dict of decoded values (``_step`` included; NaN and infinities as the strings
 "nan", "inf", "-inf", as in the CSV files), and the exit code of the exit record
@@ -84,14 +84,16 @@ def put(target, item):
 
 
 def read_run(path):
-    run = {"dir": str(path.parent), "id": None, "start": None, "config": {}, "history": [],
-           "exit_code": None}
+    run = {"dir": str(path.parent), "id": None, "name": None, "group": None, "start": None,
+           "config": {}, "history": [], "exit_code": None}
     for raw in records(path):
         r = pb.Record()
         r.ParseFromString(raw)
         kind = r.WhichOneof("record_type")
         if kind == "run":
             run["id"] = r.run.run_id
+            run["name"] = r.run.display_name
+            run["group"] = r.run.run_group
             run["start"] = r.run.start_time.seconds + r.run.start_time.nanos * 1e-9
             for item in r.run.config.update:
                 put(run["config"], item)

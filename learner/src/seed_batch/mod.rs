@@ -20,9 +20,10 @@
 //!
 //! Supported: the paper's configuration and its settings that do not change the
 //! update's structure (sizes, n-step, gamma, signs, FSQ on or off, AdamW weight decay,
-//! the critic target's rate, `td3.actor_q`, precision). Refused with an error naming the
-//! setting: no representation learning, the reward and projection heads, the
-//! stop-gradient target, critic subsets, CUDA graphs.
+//! the critic target's rate, `td3.actor_q`, critic ensembles larger than the subset
+//! drawn for each use, the stop-gradient target, the reward and projection heads,
+//! precision). Refused with an error naming the setting: no representation learning,
+//! CUDA graphs.
 
 mod nets;
 mod update;
@@ -31,7 +32,7 @@ use std::collections::HashMap;
 
 use tch::{nn, Device, Tensor};
 
-use iqrl_common::config::{Config, TargetEncoder};
+use iqrl_common::config::Config;
 use iqrl_common::fsq::Fsq;
 use iqrl_common::precision::{self, Compute};
 
@@ -39,6 +40,7 @@ use crate::agent::{Adam, Agent};
 use crate::error::{LearnerError, Result};
 
 pub use nets::stack_stores;
+pub use update::SeedDraws;
 
 /// The roles of [`Agent::stores`], in its order.
 const ROLES: [&str; 6] =
@@ -67,17 +69,8 @@ pub struct SeedBatch {
 /// Why `cfg` cannot be trained as a seed batch (`None`: it can).
 pub fn unsupported(cfg: &Config) -> Option<String> {
     let e = &cfg.encoder;
-    let q = &cfg.td3;
     let why = if !e.enabled {
         "encoder.enabled = false (plain TD3)"
-    } else if e.reward_head {
-        "encoder.reward_head = true"
-    } else if e.projection_head {
-        "encoder.projection_head = true"
-    } else if e.target != TargetEncoder::Ema {
-        "encoder.target other than \"ema\""
-    } else if q.num_critics > q.critic_subset {
-        "td3.num_critics above td3.critic_subset (random critic subsets)"
     } else if cfg.system.cuda_graphs {
         "system.cuda_graphs = true"
     } else {

@@ -3,7 +3,7 @@
 
 use tch::{nn, Device, Kind, Tensor};
 
-use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign};
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign, TargetEncoder};
 use iqrl_common::fsq::Fsq;
 use iqrl_common::precision;
 use iqrl_common::TaskSpec;
@@ -17,6 +17,11 @@ use crate::replay::Batch;
 pub(super) struct Nets {
     encoder: Encoder,
     dynamics: Mlp,
+    /// The reward head `[z, a] -> r` (`encoder.reward_head`).
+    reward_head: Option<Mlp>,
+    /// The projection head and its EMA copy (`encoder.projection_head`, Fig. 9).
+    projection: Option<Mlp>,
+    target_projection: Option<Mlp>,
     actor: Actor,
     critic: Critic,
     target_encoder: Encoder,
@@ -39,6 +44,7 @@ impl Nets {
             cfg.td3.mlp_dims.len(),
         );
         let v: Vec<Vars> = stores.iter().map(Vars::of).collect();
+        let e = &cfg.encoder;
         let low = Tensor::from_slice(&dims.action_low).to_device(device);
         let high = Tensor::from_slice(&dims.action_high).to_device(device);
         let actor = |v: &Vars| Actor {
@@ -56,6 +62,11 @@ impl Nets {
             target_actor: actor(&v[3]),
             critic: Critic::new(&v[4], "critic", mlp_h),
             target_critic: Critic::new(&v[5], "critic", mlp_h),
+            reward_head: e
+                .reward_head
+                .then(|| Mlp::new(&v[0], "reward_head", cfg.encoder.dynamics_mlp_dims.len())),
+            projection: e.projection_head.then(|| Mlp::new(&v[0], "projection", mlp_h)),
+            target_projection: e.projection_head.then(|| Mlp::new(&v[1], "projection", mlp_h)),
         }
     }
 }
@@ -76,30 +87,93 @@ fn stack(batches: &[Batch]) -> Batch {
     }
 }
 
+/// The random numbers of one batched update, each seed's row what that seed's agent
+/// draws alone, in its order ([`SeedBatch::draw`]): the smoothing noise, then (for an
+/// ensemble larger than `td3.critic_subset`) the critics of the TD target's min and
+/// those of the actor's objective.
+pub struct SeedDraws {
+    /// Standard normal `[S, B, act]`.
+    pub noise: Tensor,
+    /// Indices of the critics drawn for the target, `[S, subset]`.
+    pub target_critics: Option<Tensor>,
+    /// Indices of the critics drawn for the actor, `[S, subset]`.
+    pub actor_critics: Option<Tensor>,
+}
+
+impl SeedDraws {
+    /// The seeds' draws stacked, seed `k`'s from `draws[k]` ([`SeedBatch::draw`]).
+    pub fn stack(draws: &[SeedDraws]) -> Self {
+        let st = |f: fn(&SeedDraws) -> Option<&Tensor>| {
+            let rows: Option<Vec<Tensor>> =
+                draws.iter().map(|d| f(d).map(Tensor::shallow_clone)).collect();
+            rows.map(|r| Tensor::stack(&r, 0))
+        };
+        Self {
+            noise: st(|d| Some(&d.noise)).expect("every draw has noise"),
+            target_critics: st(|d| d.target_critics.as_ref()),
+            actor_critics: st(|d| d.actor_critics.as_ref()),
+        }
+    }
+}
+
+/// The critics `draw` (`[S, k]`) selects from `q: [S, E, B]`: `[S, k, B]`.
+fn drawn(q: &Tensor, draw: &Option<Tensor>) -> Tensor {
+    match draw {
+        Some(idx) => {
+            let sz = q.size();
+            let k = idx.size()[1];
+            q.gather(1, &idx.unsqueeze(-1).expand([sz[0], k, sz[2]], false), false)
+        }
+        None => q.shallow_clone(),
+    }
+}
+
 impl SeedBatch {
-    /// One update of every seed, seed `k` on `batches[k]`; target policy smoothing
-    /// draws fresh standard normal noise `[S, B, act]`. Returns each seed's statistics.
+    /// One update of every seed, seed `k` on `batches[k]`, with fresh draws from
+    /// libtorch's generator. Returns each seed's statistics.
     pub fn update_on(&mut self, batches: &[Batch]) -> Vec<UpdateStats> {
         assert_eq!(batches.len(), self.seeds, "one batch per seed");
-        let s = batches[0].action.size();
-        let noise = Tensor::randn([self.seeds as i64, s[0], s[2]], (Kind::Float, self.device));
-        self.update_with_noise(batches, &noise)
+        let draws: Vec<SeedDraws> = batches.iter().map(|b| self.draw(b)).collect();
+        self.update_with_draws(batches, &SeedDraws::stack(&draws))
     }
 
-    /// [`Self::update_on`] with given smoothing noise `[S, B, act]` (seed `k`'s row is
-    /// what agent `k` would have drawn), for the equivalence tests.
+    /// One seed's draws for an update on `batch` (rows `[B, act]` and `[subset]`), from
+    /// libtorch's current generator in the single-seed agent's order: with that seed's
+    /// generator installed, exactly what its agent draws.
+    pub fn draw(&self, batch: &Batch) -> SeedDraws {
+        let (b, act) = (batch.action.size()[0], batch.action.size()[2]);
+        let noise = Tensor::randn([b, act], (Kind::Float, self.device));
+        let e = self.cfg.td3.num_critics as i64;
+        let k = self.cfg.td3.critic_subset as i64;
+        let subset =
+            || (e > k).then(|| Tensor::randperm(e, (Kind::Int64, self.device)).narrow(0, 0, k));
+        let target_critics = subset();
+        let actor_critics = subset();
+        SeedDraws { noise, target_critics, actor_critics }
+    }
+
+    /// [`Self::update_on`] with given smoothing noise `[S, B, act]` and every critic in
+    /// the min (an ensemble of `td3.critic_subset` critics at most).
     pub fn update_with_noise(&mut self, batches: &[Batch], noise: &Tensor) -> Vec<UpdateStats> {
+        let d =
+            SeedDraws { noise: noise.shallow_clone(), target_critics: None, actor_critics: None };
+        self.update_with_draws(batches, &d)
+    }
+
+    /// [`Self::update_on`] with given draws (stacked, [`SeedDraws::stack`]).
+    pub fn update_with_draws(&mut self, batches: &[Batch], draws: &SeedDraws) -> Vec<UpdateStats> {
         let batch = stack(batches);
         let actor_step = (self.updates + 1).is_multiple_of(self.cfg.td3.actor_update_freq as u64);
-        precision::scope(self.compute, || self.update_stacked(&batch, noise, actor_step))
+        precision::scope(self.compute, || self.update_stacked(&batch, draws, actor_step))
     }
 
     fn update_stacked(
         &mut self,
         batch: &Batch,
-        noise: &Tensor,
+        draws: &SeedDraws,
         actor_step: bool,
     ) -> Vec<UpdateStats> {
+        let noise = &draws.noise;
         self.updates += 1;
         let (e, q) = (self.cfg.encoder.clone(), self.cfg.td3.clone());
 
@@ -109,7 +183,9 @@ impl SeedBatch {
         rep_loss.sum(Kind::Float).backward();
         let rep_gn = clip_grad_norm_per_seed(self.rep_opt.params(), e.grad_clip);
         self.rep_opt.step();
-        polyak(&self.stores[1], &self.stores[0], e.tau);
+        if e.target == TargetEncoder::Ema {
+            polyak(&self.stores[1], &self.stores[0], e.tau);
+        }
 
         // 2. Critic, Eq. (6), on latents of the updated online encoder (no gradient).
         let (z, z_boot) = self.td_latents(batch);
@@ -119,7 +195,8 @@ impl SeedBatch {
             let scale = &n.actor.scale;
             let eps = (noise * q.policy_noise).clamp(-q.noise_clip, q.noise_clip) * scale;
             let a = (a + eps).clamp_tensor(Some(&n.actor.low), Some(&n.actor.high));
-            let q_min = n.target_critic.forward(&z_boot, &a).amin(1, false); // [S, B]
+            let q = n.target_critic.forward(&z_boot, &a); // [S, E, B]
+            let q_min = drawn(&q, &draws.target_critics).amin(1, false); // [S, B]
             &batch.nstep_return + &batch.bootstrap_discount * q_min
         });
         let qv = self.nets.critic.forward(&z, &batch.action.select(2, 0)); // [S, E, B]
@@ -140,7 +217,7 @@ impl SeedBatch {
         let actor_loss = actor_step.then(|| {
             let a = self.nets.actor.forward(&z);
             set_requires_grad(self.critic_opt.params(), false);
-            let qa = self.nets.critic.forward(&z, &a);
+            let qa = drawn(&self.nets.critic.forward(&z, &a), &draws.actor_critics);
             let value = match q.actor_q {
                 ActorQ::Min => qa.amin(1, false),
                 ActorQ::Mean => qa.mean_dim(1, false, Kind::Float),
@@ -183,25 +260,58 @@ impl SeedBatch {
         let (s, b, od) = (sz[0], sz[1], sz[3]);
         let z0 = n.encoder.forward(&batch.obs.select(2, 0)); // [S, B, D]
         let d = z0.size()[2];
+        // The momentum encoder, or the online one under stop-gradient (Fig. 8's ablation).
+        let target_encoder = match self.cfg.encoder.target {
+            TargetEncoder::Ema => &n.target_encoder,
+            TargetEncoder::StopGrad => &n.encoder,
+        };
         let target = tch::no_grad(|| {
-            n.target_encoder.forward(&batch.obs.narrow(2, 1, h).reshape([s, b * h, od]))
+            target_encoder.forward(&batch.obs.narrow(2, 1, h).reshape([s, b * h, od]))
         })
         .view([s, b, h, d]);
         let mut z = z0;
+        let mut inputs = Vec::with_capacity(h as usize);
         let mut preds = Vec::with_capacity(h as usize);
         for i in 0..h {
+            inputs.push(z.shallow_clone());
             let x = Tensor::cat(&[&z, &batch.action.select(2, i)], -1);
             z = n.encoder.quantize(&(&z + n.dynamics.forward(&x)));
             preds.push(z.shallow_clone());
         }
-        let cos = Tensor::cosine_similarity(&Tensor::stack(&preds, 2), &target, -1, 1e-8); // [S, B, H]
+        let pred = Tensor::stack(&preds, 2); // [S, B, H, D]
+                                             // `[S, B, H, in] -> [S, B, H, out]` through a per-seed MLP.
+        let per_step = |m: &Mlp, x: &Tensor| {
+            let out = m.forward(&x.reshape([s, b * h, -1]));
+            let o = out.size()[2];
+            out.view([s, b, h, o])
+        };
+        let (p, t) = match (&n.projection, &n.target_projection) {
+            (Some(proj), Some(ema)) => {
+                // The EMA copy, or the online head without gradient (stop-gradient target).
+                let t = tch::no_grad(|| match self.cfg.encoder.target {
+                    TargetEncoder::Ema => per_step(ema, &target),
+                    TargetEncoder::StopGrad => per_step(proj, &target),
+                });
+                (per_step(proj, &pred), t)
+            }
+            _ => (pred, target),
+        };
+        let cos = Tensor::cosine_similarity(&p, &t, -1, 1e-8); // [S, B, H]
         let valid = batch.valid.narrow(2, 0, h);
-        let per_h = (cos * valid).mean_dim(1, false, Kind::Float); // [S, H]
+        let per_h = (cos * &valid).mean_dim(1, false, Kind::Float); // [S, H]
         let weighted = (&per_h * &self.rep_weights).sum_dim_intlist(1, false, Kind::Float);
-        let loss = match self.cfg.encoder.loss_sign {
+        let mut loss = match self.cfg.encoder.loss_sign {
             LossSign::AsPrinted => weighted,
             LossSign::NegativeCosine => -weighted,
         };
+        if let Some(head) = &n.reward_head {
+            // The reward-prediction term of the ablation: (r_hat(z_h, a_h) - r_h)^2.
+            let x = Tensor::cat(&[Tensor::stack(&inputs, 2), batch.action.narrow(2, 0, h)], -1);
+            let r = per_step(head, &x).squeeze_dim(-1); // [S, B, H]
+            let se = (r - batch.reward.narrow(2, 0, h)).square() * &valid;
+            let per_h = se.mean_dim(1, false, Kind::Float); // [S, H]
+            loss += (per_h * &self.rep_weights).sum_dim_intlist(1, false, Kind::Float);
+        }
         (loss, per_h.mean_dim(1, false, Kind::Float).detach())
     }
 

@@ -262,6 +262,36 @@ pub async fn run<B: Backend>(
     Ok(state)
 }
 
+/// One seed of [`run_group`]: its listener, settings, backend and resumed counters.
+pub type GroupMember<B> = (tokio::net::TcpListener, Settings, B, Option<ServiceState>);
+
+/// Serves several learners in one process, member `k` on its own listener exactly as
+/// [`run`] serves one (for the seeds of a batched group: [`backend::SeedBackend`]),
+/// until each member's run is done or `shutdown` resolves; returns each member's
+/// outcome in order. A member that fails (a seed whose losses diverged) stops alone.
+pub async fn run_group<B: Backend>(
+    members: Vec<GroupMember<B>>,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Vec<Result<ServiceState>> {
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let runs = members.into_iter().map(|(listener, settings, backend, resumed)| {
+        let mut stop = stop_rx.clone();
+        let stopped = async move {
+            let _ = stop.wait_for(|s| *s).await;
+        };
+        run(listener, settings, backend, resumed, stopped)
+    });
+    let all = futures::future::join_all(runs);
+    tokio::pin!(all);
+    tokio::select! {
+        outcomes = &mut all => return outcomes,
+        _ = shutdown => {
+            let _ = stop_tx.send(true);
+        }
+    }
+    all.await
+}
+
 /// Starts the metrics endpoint on (a clone of) `listener`.
 fn serve_metrics(
     listener: &std::net::TcpListener,

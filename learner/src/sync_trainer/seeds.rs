@@ -26,14 +26,14 @@
 
 use std::time::Instant;
 
-use tch::{Device, Kind, Tensor};
+use tch::Device;
 
 use iqrl_common::env::BatchEnv;
 
 use super::{EvalRow, SyncTrainer};
 use crate::agent::UpdateStats;
 use crate::error::{LearnerError, Result};
-use crate::seed_batch::SeedBatch;
+use crate::seed_batch::{SeedBatch, SeedDraws};
 use crate::torch_ext;
 
 /// The state of libtorch's default generators that an agent draws from: the CPU one and,
@@ -186,19 +186,20 @@ impl<E: BatchEnv> SeedGroup<E> {
         let log_every = self.trainers[0].cfg.system.log_every_updates.max(1);
         for _ in 0..n {
             let mut batches = Vec::with_capacity(self.trainers.len());
-            let mut noise = Vec::with_capacity(self.trainers.len());
+            let mut draws = Vec::with_capacity(self.trainers.len());
             for k in 0..self.trainers.len() {
                 let b = {
                     let tr = &mut self.trainers[k];
                     tr.agent.sample(&tr.replay)?
                 };
-                // What the single-seed update draws first: standard normal [B, act].
-                let shape = [b.action.size()[0], b.action.size()[2]];
-                let device = self.batch.device();
-                noise.push(self.with_rng(k, |_| Ok(Tensor::randn(shape, (Kind::Float, device))))?);
+                // What the single-seed update draws, in its order, from the seed's own
+                // generator: the smoothing noise, then any critic subsets.
+                self.rngs[k].install()?;
+                draws.push(self.batch.draw(&b));
+                self.rngs[k] = TorchRng::capture(self.batch.device())?;
                 batches.push(b);
             }
-            let stats = self.batch.update_with_noise(&batches, &Tensor::stack(&noise, 0));
+            let stats = self.batch.update_with_draws(&batches, &SeedDraws::stack(&draws));
             let mut stats: Vec<Option<UpdateStats>> = stats.into_iter().map(Some).collect();
             for &k in active {
                 let tr = &mut self.trainers[k];

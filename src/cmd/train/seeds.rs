@@ -4,34 +4,15 @@
 //! seeds of one variant and `iqrl eval` / `iqrl export` take each as they take any run.
 //! `iqrl train --resume GROUP_DIR` continues the whole group.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{bail, Context};
 use iqrl_common::config::{Config, Override};
-use iqrl_common::rundir::RunDir;
+pub use iqrl_common::rundir::is_group;
+use iqrl_common::rundir::{group_seed_dirs as seed_dirs, RunDir};
 use iqrl_learner::sync_trainer::{SeedGroup, SyncTrainer};
 
 use super::{envs, resume_config, TrainArgs};
-
-/// Whether `dir` is a group directory: no run of its own, run directories `s<seed>/` in it.
-pub fn is_group(dir: &Path) -> bool {
-    !dir.join("config.toml").exists() && !seed_dirs(dir).is_empty()
-}
-
-/// The seeds' run directories of a group, in seed order.
-fn seed_dirs(dir: &Path) -> Vec<PathBuf> {
-    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
-    let mut dirs: Vec<(u64, PathBuf)> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("config.toml").is_file())
-        .filter_map(|p| {
-            let seed = p.file_name()?.to_str()?.strip_prefix('s')?.parse().ok()?;
-            Some((seed, p))
-        })
-        .collect();
-    dirs.sort();
-    dirs.into_iter().map(|(_, p)| p).collect()
-}
 
 /// A new group for `seeds` (`extra` as `iqrl train` builds it, without the seed).
 pub fn run_new(a: &TrainArgs, extra: &[Override]) -> anyhow::Result<()> {
@@ -66,11 +47,11 @@ pub fn run_new(a: &TrainArgs, extra: &[Override]) -> anyhow::Result<()> {
         trainers.push(SyncTrainer::new(cfg, run, env, eval_env)?);
     }
     println!("GROUP_DIR {}", group.display());
-    train(trainers, &group)
+    train(trainers, &group, a.wandb)
 }
 
 /// Continues the group in `group` from its seeds' latest checkpoints.
-pub fn run_resume(group: &Path, overrides: &[Override]) -> anyhow::Result<()> {
+pub fn run_resume(group: &Path, overrides: &[Override], wandb: bool) -> anyhow::Result<()> {
     let mut trainers = Vec::new();
     for dir in seed_dirs(group) {
         let run = RunDir::open(&dir)?;
@@ -89,12 +70,28 @@ pub fn run_resume(group: &Path, overrides: &[Override]) -> anyhow::Result<()> {
         bail!("{} is complete; pass --env-steps N with a larger N to train on", group.display());
     }
     println!("RESUMED group {} at env_step {}", group.display(), trainers[0].env_step());
-    train(trainers, group)
+    train(trainers, group, wandb)
 }
 
-fn train(trainers: Vec<SyncTrainer<iqrl_actor::env::VecEnv>>, group: &Path) -> anyhow::Result<()> {
+fn train(
+    trainers: Vec<SyncTrainer<iqrl_actor::env::VecEnv>>,
+    group: &Path,
+    wandb: bool,
+) -> anyhow::Result<()> {
+    // One W&B run per seed, grouped by the group's directory.
+    let sidecars = match wandb {
+        true => trainers
+            .iter()
+            .map(|t| crate::wandb::Sidecar::start(t.run_dir()))
+            .collect::<anyhow::Result<Vec<_>>>()?,
+        false => Vec::new(),
+    };
     let mut g = SeedGroup::new(trainers)?;
-    let evals = g.run()?;
+    let evals = g.run().map_err(anyhow::Error::from);
+    for s in sidecars {
+        s.finish(evals.is_ok());
+    }
+    let evals = evals?;
     for (k, (t, rows)) in g.trainers().iter().zip(&evals).enumerate() {
         let seed = t.config().train.seed;
         match rows.last() {

@@ -61,6 +61,11 @@ pub trait Backend: Send + 'static {
     fn eval_columns(&mut self) -> crate::Result<Vec<(String, f64)>> {
         Ok(Vec::new())
     }
+    /// Called once when the budget is spent and every owed update is done: no update
+    /// follows (a seed of a batched group leaves the batch here).
+    fn finished(&mut self) -> crate::Result<()> {
+        Ok(())
+    }
 }
 
 /// Fixed settings of the loop.
@@ -312,6 +317,7 @@ impl<B: Backend> LearnerLoop<B> {
                     self.publish_weights()?;
                 }
                 self.checkpoint()?;
+                self.backend.finished()?;
             }
             self.maybe_status();
         }

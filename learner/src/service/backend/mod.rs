@@ -1,6 +1,12 @@
 //! [`Backend`]s of the learner loop: [`AgentBackend`] (the iQRL agent and its replay
 //! buffer, what `iqrl learner` runs) and [`ReplayOnly`] (a replay buffer without
-//! learning, what `iqrl bench ingest` measures storing into).
+//! learning, what `iqrl bench ingest` measures storing into), and [`SeedBackend`]
+//! (one seed of a learner that trains several, its updates batched with the others'
+//! through a [`SeedEngine`]).
+
+mod seeds;
+
+pub use seeds::{SeedBackend, SeedEngine};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
