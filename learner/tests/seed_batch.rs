@@ -6,11 +6,11 @@ mod support;
 
 use std::collections::HashMap;
 
-use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign, TargetEncoder};
+use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign, Precision, TargetEncoder};
 use iqrl_learner::agent::Agent;
 use iqrl_learner::seed_batch::{SeedBatch, SeedDraws};
 use support::{dims, lock, replay, small_cfg};
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 fn with_seed(cfg: &Config, seed: u64) -> Config {
     let mut c = cfg.clone();
@@ -172,6 +172,55 @@ fn the_stop_gradient_target_is_the_online_encoder() {
     let mut cfg = small_cfg();
     cfg.encoder.target = TargetEncoder::StopGrad;
     batch_equals_singles(&cfg, &[11, 12], 3, 1e-4);
+}
+
+/// `system.precision = "bf16"` in the batch: from the same agents, batches and draws
+/// the batched updates follow the float32 batch's to bf16's precision, are not its
+/// arithmetic (the products run in bf16), and every weight and moment stays float32.
+#[test]
+fn a_bf16_batch_tracks_the_float32_batch() {
+    let _guard = lock();
+    let cfg = small_cfg();
+    let r = replay(&cfg);
+    let mut half_cfg = cfg.clone();
+    half_cfg.system.precision = Precision::Bf16;
+    let build = |c: &Config| -> Vec<Agent> {
+        [1, 2]
+            .iter()
+            .map(|&s| Agent::new(&with_seed(c, s), &dims(), Device::Cpu).unwrap())
+            .collect()
+    };
+    let (mut full_agents, mut half_agents) = (build(&cfg), build(&half_cfg));
+    let mut full = SeedBatch::from_agents(&mut full_agents.iter_mut().collect::<Vec<_>>()).unwrap();
+    let mut half = SeedBatch::from_agents(&mut half_agents.iter_mut().collect::<Vec<_>>()).unwrap();
+    let mut differs = false;
+    for step in 0..3 {
+        let batches: Vec<_> = full_agents.iter_mut().map(|a| a.sample(&r).unwrap()).collect();
+        tch::manual_seed(200 + step);
+        let draws: Vec<SeedDraws> = batches.iter().map(|b| full.draw(b)).collect();
+        let draws = SeedDraws::stack(&draws);
+        let a = full.update_with_draws(&batches, &draws);
+        let b = half.update_with_draws(&batches, &draws);
+        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+            for ((name, x), (_, y)) in x.values().iter().zip(y.values()) {
+                if !["rep_loss", "critic_loss", "q_mean"].contains(name) {
+                    continue;
+                }
+                let tol = 0.05 * (0.1 + x.abs().max(y.abs()));
+                assert!((x - y).abs() <= tol, "update {step} seed {k}: {name} fp32 {x} bf16 {y}");
+                differs |= *x != y;
+            }
+        }
+    }
+    assert!(differs, "bf16 gave exactly the float32 statistics: the products did not run in bf16");
+    for (k, agent) in half_agents.iter_mut().enumerate() {
+        half.write_back(k, agent).unwrap();
+        for (role, vs) in agent.stores() {
+            for (n, t) in vs.variables() {
+                assert_eq!(t.kind(), Kind::Float, "seed {k}: {role} {n}");
+            }
+        }
+    }
 }
 
 #[test]
