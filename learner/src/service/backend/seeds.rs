@@ -89,6 +89,13 @@ impl SeedEngine {
             if let Some(st) = g.results[k].take() {
                 return Ok(st);
             }
+            if g.pending[k].is_none() {
+                // A round took this seed's batch and gave nothing back: it panicked.
+                return Err(LearnerError::SeedBatch(
+                    "the batched update of the seeds failed (see the log of the seed that ran it)"
+                        .into(),
+                ));
+            }
             let all_in = (0..g.left.len()).all(|j| g.left[j] || g.pending[j].is_some());
             if all_in {
                 g.run_round();
