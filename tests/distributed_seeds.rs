@@ -130,6 +130,57 @@ fn local_runs_every_seed_with_its_actor_and_evaluator() {
     assert!(local.stdout().contains("seed 4: "), "{}", local.stdout());
 }
 
+/// Two free consecutive ports: seed k's metrics port is the flag's port + k.
+fn free_port_pair() -> u16 {
+    loop {
+        let a = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let p = a.local_addr().unwrap().port();
+        if p < u16::MAX && std::net::TcpListener::bind(("127.0.0.1", p + 1)).is_ok() {
+            return p;
+        }
+    }
+}
+
+/// The body of `GET /metrics` at `addr`.
+fn scrape(addr: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    let _ = s.read_to_string(&mut out);
+    assert!(out.starts_with("HTTP/1.1 200"), "{addr}: {out}");
+    out
+}
+
+#[test]
+fn each_seed_serves_its_own_metrics_on_the_flag_port_plus_k() {
+    let dir = tempfile::tempdir().unwrap();
+    let group = dir.path().join("group");
+    let port = free_port_pair();
+    let mut args = vec!["--seeds".to_string(), "1,2".into()];
+    args.extend(["--metrics-listen".to_string(), format!("127.0.0.1:{port}")]);
+    args.extend(fresh_args(&group, 2_000, &[]));
+    let (learner, addrs) = learner(dir.path(), "learner", "127.0.0.1:0", &args);
+    let addrs = seed_addrs(&addrs);
+    // An actor of seed 1 only: seed 1's endpoint counts it, seed 2's does not.
+    let url = format!("http://{}", addrs[0].1);
+    let actor = spawn(dir.path(), "actor", &["actor", "--learner", &url].map(String::from));
+    let metrics = |k: u16| scrape(&format!("127.0.0.1:{}", port + k));
+    let end = std::time::Instant::now() + Duration::from_secs(120);
+    while !metrics(0).contains("iqrl_actors_registered{role=\"train\"} 1") {
+        let late = std::time::Instant::now() > end;
+        assert!(!late, "seed 1 never counted its actor: {}\n{}", metrics(0), actor.log_tail());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let second = metrics(1);
+    assert!(second.contains("iqrl_env_step_budget 2000"), "seed 2: {second}");
+    assert!(second.contains("iqrl_actors_registered{role=\"train\"} 0"), "seed 2: {second}");
+    let mut learner = learner;
+    learner.signal(libc::SIGTERM);
+    assert!(learner.wait(Duration::from_secs(60)).success(), "{}", learner.log_tail());
+}
+
 #[test]
 fn what_a_group_cannot_train_is_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
@@ -147,6 +198,5 @@ fn what_a_group_cannot_train_is_refused_before_anything_is_written() {
     };
     refused(&["--seeds", "1,1"], "--seeds lists seed 1 twice");
     refused(&["--seeds", "1,2", "--set", "encoder.enabled=false"], "encoder.enabled = false");
-    refused(&["--seeds", "1,2", "--metrics-listen", "127.0.0.1:0"], "--metrics-listen");
     refused(&["--seeds", "1,2", "--seed", "3"], "--seed");
 }

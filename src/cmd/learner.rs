@@ -38,13 +38,14 @@ pub struct LearnerArgs {
     pub seed: Option<u64>,
     /// Serve these seeds in one process, their updates batched over the seeds (e.g.
     /// `--seeds 1,2,3`): seed k listens on the --listen port + k (all on free ports with
-    /// port 0; --addr-file gets one `SEED ADDR` line each) and writes the run directory
+    /// port 0; --addr-file gets one `SEED ADDR` line each; its --metrics-listen and
+    /// --health-listen ports are those ports + k too) and writes the run directory
     /// `s<seed>/` under the group's directory (`--run-dir`, or
     /// `runs/<task>-seeds1-2-3-<time>/`). `--resume GROUP_DIR` continues a group.
     #[arg(
         long,
         value_delimiter = ',',
-        conflicts_with_all = ["seed", "resume", "metrics_listen", "health_listen"]
+        conflicts_with_all = ["seed", "resume"]
     )]
     pub seeds: Vec<u64>,
     /// Environment steps to train for (same as `--set train.env_steps=N`; with
@@ -158,7 +159,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     let spec = TaskSpec::of_config(&cfg)?;
     let (backend, state) = AgentBackend::open(&cfg, &spec, &run, resumed)?;
     let wandb = a.wandb.then(|| crate::wandb::Sidecar::start(&run)).transpose()?;
-    let security = security(&a)?;
+    let security = security(&a, a.health_listen)?;
     let d = &cfg.distributed;
     tracing::info!(
         run = %run.root().display(), task = %cfg.train.task, resumed,
@@ -192,15 +193,15 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     crate::wandb::finish(wandb, served)
 }
 
-/// Token, TLS and the health-only port of the flags.
-fn security(a: &LearnerArgs) -> anyhow::Result<Security> {
+/// Token and TLS of the flags, and the health-only port on `health_listen`.
+fn security(a: &LearnerArgs, health_listen: Option<SocketAddr>) -> anyhow::Result<Security> {
     Ok(Security {
         token: read_token(a.token_file.as_deref())?,
         tls: match (&a.tls_cert, &a.tls_key) {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
         },
-        health_port: match a.health_listen {
+        health_port: match health_listen {
             Some(addr) => {
                 let l = std::net::TcpListener::bind(addr)
                     .with_context(|| format!("binding the health port {addr}"))?;

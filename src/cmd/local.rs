@@ -59,7 +59,7 @@ pub struct LocalArgs {
     pub seed: Option<u64>,
     /// Train these seeds in one learner process, their updates batched (e.g. `--seeds
     /// 1,2,3`); every seed gets `--actors` train actors and its own evaluator.
-    #[arg(long, value_delimiter = ',', conflicts_with_all = ["seed", "metrics_listen"])]
+    #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
     pub seeds: Vec<u64>,
     /// Env-step budget (default: 40000 for the default task, else train.env_steps).
     #[arg(long)]
@@ -144,7 +144,12 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     }
     if let Some(m) = a.metrics_listen {
         learner_cmd.args(["--metrics-listen", &m.to_string()]);
-        println!("learner metrics: http://{m}/metrics");
+        match a.seeds.is_empty() {
+            true => println!("learner metrics: http://{m}/metrics"),
+            false => println!(
+                "learner metrics: http://{m}/metrics for the first seed, port + k for seed k"
+            ),
+        }
     }
     for s in &sets {
         learner_cmd.args(["--set", s]);

@@ -13,18 +13,24 @@ use iqrl_common::TaskSpec;
 use iqrl_learner::service::backend::{AgentBackend, SeedBackend, SeedEngine};
 use iqrl_learner::service::{self, GroupMember, Settings};
 
-use super::{integer_override, security, with_resume_overrides, LearnerArgs};
+use super::{bind_metrics, integer_override, security, with_resume_overrides, LearnerArgs};
 
 /// Runs `iqrl learner` for a group of seeds (new with `--seeds`, or `--resume`d).
 pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
-    if a.metrics_listen.is_some() || a.health_listen.is_some() {
-        bail!(
-            "a learner of several seeds has no --metrics-listen or --health-listen yet (the \
-             standard health service answers on every seed's port); drop them"
-        );
-    }
     if a.wandb {
         crate::wandb::check()?;
+    }
+    // Bound first, so that a taken port fails before anything else happens: seed k's
+    // metrics and health-only ports are the flags' ports + k, as its gRPC port is.
+    let seeds_given = match &a.resume {
+        Some(group) => group_seed_dirs(group).len(),
+        None => a.seeds.len(),
+    };
+    let mut per_seed_ports = Vec::new();
+    for k in 0..seeds_given {
+        let metrics = bind_metrics(a.metrics_listen.as_deref().map(|m| seed_addr(*m, k)))?;
+        let security = security(a, a.health_listen.map(|h| seed_addr(h, k)))?;
+        per_seed_ports.push((metrics, security));
     }
     let mut flags = a.distributed_overrides();
     flags.extend(a.env_steps.map(|n| integer_override("train.env_steps", n)));
@@ -44,7 +50,6 @@ pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
     let cfgs: Vec<&Config> = members.iter().map(|m| &m.0).collect();
     let spec = TaskSpec::of_config(cfgs[0])?;
     let seeds: Vec<u64> = cfgs.iter().map(|c| c.train.seed).collect();
-    let security = security(a)?;
 
     let mut backends = Vec::new();
     let mut states = Vec::new();
@@ -75,8 +80,8 @@ pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
         };
         let mut group_members: Vec<GroupMember<SeedBackend>> = Vec::new();
         let mut lines = String::new();
-        let parts = members.into_iter().zip(backends).zip(states).enumerate();
-        for (k, (((cfg, run), backend), state)) in parts {
+        let parts = members.into_iter().zip(backends).zip(states).zip(per_seed_ports);
+        for (k, ((((cfg, run), backend), state), (metrics, security))) in parts.enumerate() {
             let addr = seed_addr(a.listen, k);
             let listener = tokio::net::TcpListener::bind(addr)
                 .await
@@ -84,7 +89,8 @@ pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
             let bound = listener.local_addr()?;
             tracing::info!(seed = cfg.train.seed, addr = %bound, run = %run.root().display(), "listening");
             lines.push_str(&format!("{} {bound}\n", cfg.train.seed));
-            let settings = Settings::from_config(&cfg, spec.clone(), Some(run), security.clone());
+            let mut settings = Settings::from_config(&cfg, spec.clone(), Some(run), security);
+            settings.metrics = metrics.map(std::sync::Arc::new);
             let beat = settings.learner_loop.heartbeat.clone();
             let backend = SeedBackend::new(backend, k, engine.clone(), beat);
             group_members.push((listener, settings, backend, state));

@@ -7,8 +7,11 @@
 //! in, the last to arrive runs the batched update for all and each loop takes its own
 //! statistics. So the seeds advance in lockstep, one update each per round: a seed
 //! whose actors are slower holds the others back (their actors are then held back by
-//! their rate limiters), and a seed without actors pauses the group until it has some
-//! again. A seed leaves the batch when its budget is spent or its loop ends (its slot
+//! their rate limiters), and a seed without actors pauses the group's updates until it
+//! has some again. A loop waits for its round at most [`ROUND_WAIT`], then takes its
+//! batch back and serves a turn (its actors' chunks and registrations, its status,
+//! metrics and checkpoints) before it hands a batch in again, so a waiting seed keeps
+//! serving. A seed leaves the batch when its budget is spent or its loop ends (its slot
 //! is then still computed, on another seed's batch, and never read again), so the
 //! others go on at their own pace.
 //!
@@ -33,6 +36,10 @@ use super::AgentBackend;
 /// Check the losses for NaN/inf every this many updates (reading them waits for the
 /// device).
 const FINITE_CHECK_EVERY: u64 = 50;
+
+/// How long a seed's loop waits for the other seeds' batches before it serves a turn
+/// (its commands, status, checkpoints) and hands a batch in again.
+const ROUND_WAIT: Duration = Duration::from_millis(500);
 
 /// The batched update the seeds' loops share; see the module docs.
 pub struct SeedEngine {
@@ -79,7 +86,16 @@ impl SeedEngine {
 
     /// Seed `k`'s next update on `batch`, batched with the other seeds' (waits until
     /// every seed still in the batch has handed in its own); beats `beat` while waiting.
-    fn update(&self, k: usize, batch: Batch, beat: &Heartbeat) -> Result<UpdateStats> {
+    /// With `within`, gives up after that long if the round has not formed: the batch
+    /// is taken back and `None` returned (the seed's loop serves a turn, then asks again).
+    fn update(
+        &self,
+        k: usize,
+        batch: Batch,
+        beat: &Heartbeat,
+        within: Option<Duration>,
+    ) -> Result<Option<UpdateStats>> {
+        let give_up = within.map(|d| std::time::Instant::now() + d);
         let mut g = self.lock();
         if g.left[k] {
             return Err(LearnerError::SeedBatch(format!("seed {k} has left the batch")));
@@ -87,7 +103,7 @@ impl SeedEngine {
         g.pending[k] = Some(batch);
         loop {
             if let Some(st) = g.results[k].take() {
-                return Ok(st);
+                return Ok(Some(st));
             }
             if g.pending[k].is_none() {
                 // A round took this seed's batch and gave nothing back: it panicked.
@@ -101,6 +117,11 @@ impl SeedEngine {
                 g.run_round();
                 self.turned.notify_all();
                 continue;
+            }
+            if give_up.is_some_and(|t| std::time::Instant::now() >= t) {
+                // No round has taken it (rounds run under this lock): take it back.
+                g.pending[k] = None;
+                return Ok(None);
             }
             beat.beat();
             g = self
@@ -227,27 +248,22 @@ impl SeedBackend {
         self.engine.leave(self.k);
     }
 
-    fn finite(st: &UpdateStats) -> bool {
-        [&st.rep_loss, &st.critic_loss].iter().all(|t| f64::try_from(*t).is_ok_and(f64::is_finite))
-    }
-}
-
-impl Backend for SeedBackend {
-    fn replay(&mut self) -> &mut ReplayBuffer {
-        &mut self.inner.replay
-    }
-
-    fn can_update(&self) -> bool {
-        self.inner.can_update()
-    }
-
-    fn update(&mut self, want_stats: bool) -> Result<Option<Vec<(String, f64)>>> {
+    /// One batched update, waiting at most `within` for the round (`None`: not done).
+    #[allow(clippy::type_complexity)]
+    fn update_within(
+        &mut self,
+        want_stats: bool,
+        within: Option<Duration>,
+    ) -> Result<Option<Option<Vec<(String, f64)>>>> {
         if self.left {
-            // A resumed run with a larger budget: this seed trains on alone, unbatched.
-            return self.inner.update(want_stats);
+            // Out of the batch (cannot happen in a loop: `finished` follows the last
+            // update); the seed would train on alone, unbatched.
+            return self.inner.update(want_stats).map(Some);
         }
         let batch = self.inner.agent.sample(&self.inner.replay)?;
-        let stats = self.engine.update(self.k, batch, &self.beat)?;
+        let Some(stats) = self.engine.update(self.k, batch, &self.beat, within)? else {
+            return Ok(None);
+        };
         self.stale_agent = true;
         self.since_check += 1;
         if want_stats || self.since_check >= FINITE_CHECK_EVERY {
@@ -266,7 +282,29 @@ impl Backend for SeedBackend {
         let values = want_stats
             .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect());
         self.inner.last_stats = Some(stats);
-        Ok(values)
+        Ok(Some(values))
+    }
+
+    fn finite(st: &UpdateStats) -> bool {
+        [&st.rep_loss, &st.critic_loss].iter().all(|t| f64::try_from(*t).is_ok_and(f64::is_finite))
+    }
+}
+
+impl Backend for SeedBackend {
+    fn replay(&mut self) -> &mut ReplayBuffer {
+        &mut self.inner.replay
+    }
+
+    fn can_update(&self) -> bool {
+        self.inner.can_update()
+    }
+
+    fn update(&mut self, want_stats: bool) -> Result<Option<Vec<(String, f64)>>> {
+        Ok(self.update_within(want_stats, None)?.expect("waits for its round"))
+    }
+
+    fn try_update(&mut self, want_stats: bool) -> Result<Option<Option<Vec<(String, f64)>>>> {
+        self.update_within(want_stats, Some(ROUND_WAIT))
     }
 
     fn acting_weights(&mut self) -> Result<Vec<u8>> {

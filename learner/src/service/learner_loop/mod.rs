@@ -49,6 +49,15 @@ pub trait Backend: Send + 'static {
     /// One update of the agent; with `want_stats`, its statistics to log as `(name,
     /// value)` (reading them waits for the device, so it is asked only when logging).
     fn update(&mut self, want_stats: bool) -> crate::Result<Option<Vec<(String, f64)>>>;
+    /// [`Self::update`], or `None` when it cannot be done now (a seed of a batched group
+    /// waiting for the others): the loop then serves a turn and asks again.
+    #[allow(clippy::type_complexity)]
+    fn try_update(
+        &mut self,
+        want_stats: bool,
+    ) -> crate::Result<Option<Option<Vec<(String, f64)>>>> {
+        self.update(want_stats).map(Some)
+    }
     /// Encoder and actor as safetensors.
     fn acting_weights(&mut self) -> crate::Result<Vec<u8>>;
     /// Exploration noise std for a given number of completed training episodes.
@@ -283,26 +292,7 @@ impl<B: Backend> LearnerLoop<B> {
             }
             self.answer()?;
             // 3. One owed update (once the replay can serve a batch).
-            if self.s.limiter.owed(&self.counts()) > 0 && self.backend.can_update() {
-                let log_due = self.s.log_every_updates > 0
-                    && (self.st.updates + 1).is_multiple_of(self.s.log_every_updates)
-                    && self.train_log.is_some();
-                let stats = self.backend.update(log_due)?;
-                self.st.updates += 1;
-                if let (Some(stats), Some(log)) = (stats, self.train_log.as_mut()) {
-                    // The synchronous trainer's train.csv columns, in its order.
-                    let mut cols = vec![("update".to_string(), self.st.updates as f64)];
-                    cols.extend(stats);
-                    let explore = self.backend.noise_std(self.st.episodes);
-                    cols.push(("explore_std".into(), explore));
-                    cols.push(("replay_size".into(), self.backend.replay().len() as f64));
-                    cols.push(("wall_s".into(), self.started.elapsed().as_secs_f64()));
-                    log(self.st.env_steps, &cols);
-                }
-                if self.st.updates.is_multiple_of(self.s.publish_every_updates.max(1)) {
-                    self.publish_weights()?;
-                }
-            }
+            self.update_if_owed()?;
             let done = self.done() && self.s.limiter.owed(&self.counts()) == 0;
             if done && !was_done {
                 was_done = true;
@@ -329,6 +319,33 @@ impl<B: Backend> LearnerLoop<B> {
         self.checkpoint()?;
         self.write_status();
         Ok(self.st)
+    }
+
+    /// One owed update, once the replay can serve a batch (and the backend can do it
+    /// now): logged and published as the synchronous trainer would.
+    fn update_if_owed(&mut self) -> crate::Result<()> {
+        if self.s.limiter.owed(&self.counts()) == 0 || !self.backend.can_update() {
+            return Ok(());
+        }
+        let log_due = self.s.log_every_updates > 0
+            && (self.st.updates + 1).is_multiple_of(self.s.log_every_updates)
+            && self.train_log.is_some();
+        let Some(stats) = self.backend.try_update(log_due)? else { return Ok(()) };
+        self.st.updates += 1;
+        if let (Some(stats), Some(log)) = (stats, self.train_log.as_mut()) {
+            // The synchronous trainer's train.csv columns, in its order.
+            let mut cols = vec![("update".to_string(), self.st.updates as f64)];
+            cols.extend(stats);
+            let explore = self.backend.noise_std(self.st.episodes);
+            cols.push(("explore_std".into(), explore));
+            cols.push(("replay_size".into(), self.backend.replay().len() as f64));
+            cols.push(("wall_s".into(), self.started.elapsed().as_secs_f64()));
+            log(self.st.env_steps, &cols);
+        }
+        if self.st.updates.is_multiple_of(self.s.publish_every_updates.max(1)) {
+            self.publish_weights()?;
+        }
+        Ok(())
     }
 
     fn publish_weights(&mut self) -> crate::Result<()> {
