@@ -9,6 +9,10 @@
 //! the threshold `tests/learning_seeds.rs` asks of the synchronous group. Processes and
 //! rate limiters interleave differently from run to run, so this is an outcome, not one
 //! fixed trajectory.
+//!
+//! Measured (2026-12-18, 2-core AMD EPYC, another training run beside it): outcomes 703,
+//! 537, 575 (mean 605), against 599 for the synchronous group and 626 for three separate
+//! runs in `tests/learning_seeds.rs`. About 10 min of both cores.
 
 use std::path::Path;
 use std::process::Command;
