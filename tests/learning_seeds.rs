@@ -43,18 +43,7 @@ fn train(args: &[&str], dir: &Path) {
 
 /// Mean eval return of a run's evaluations from half the budget on.
 fn outcome(run: &Path) -> f64 {
-    let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
-    let late: Vec<f64> = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let cells: Vec<&str> = l.split(',').collect();
-            let step: u64 = cells[0].parse().ok()?;
-            (step >= ENV_STEPS / 2).then(|| cells[2].parse().ok())?
-        })
-        .collect();
-    assert!(late.len() >= 3, "{}: too few evaluations: {text}", run.display());
-    late.iter().sum::<f64>() / late.len() as f64
+    mean_return_from(run, ENV_STEPS / 2)
 }
 
 #[test]

@@ -39,6 +39,23 @@ pub const CARTPOLE_LEARNING: &[&str] = &[
     "system.device=cpu",
 ];
 
+/// Mean eval return of a run's evaluations at `from` env steps and later (a learning
+/// test's outcome); at least three such evaluations, or a panic naming the run.
+pub fn mean_return_from(run: &Path, from: u64) -> f64 {
+    let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let late: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            let step: u64 = cells[0].parse().ok()?;
+            (step >= from).then(|| cells[2].parse().ok())?
+        })
+        .collect();
+    assert!(late.len() >= 3, "{}: too few evaluations: {text}", run.display());
+    late.iter().sum::<f64>() / late.len() as f64
+}
+
 /// `--set` for each of `agent`, then each of `sets` (a later one wins).
 pub fn set_all(cmd: &mut std::process::Command, agent: &[&str], sets: &[&str]) {
     for s in agent.iter().chain(sets) {
