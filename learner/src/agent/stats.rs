@@ -28,6 +28,13 @@ pub struct UpdateStats {
 }
 
 impl UpdateStats {
+    /// Whether `L_rep` and the critic loss are finite (reads them: waits for the device).
+    pub fn losses_finite(&self) -> bool {
+        [&self.rep_loss, &self.critic_loss]
+            .iter()
+            .all(|t| f64::try_from(*t).is_ok_and(f64::is_finite))
+    }
+
     /// The statistics of update number `updates` from its parts: `rep` = (`L_rep`, mean
     /// cosine, gradient norm), the critics' values `q: [E, B]` and the TD target `y: [B]`.
     pub(crate) fn of_update(

@@ -46,6 +46,20 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// The same tensors (no copy).
+    pub fn shallow_clone(&self) -> Self {
+        let c = |t: &Tensor| t.shallow_clone();
+        Self {
+            obs: c(&self.obs),
+            action: c(&self.action),
+            reward: c(&self.reward),
+            valid: c(&self.valid),
+            nstep_return: c(&self.nstep_return),
+            bootstrap_discount: c(&self.bootstrap_discount),
+            bootstrap_index: c(&self.bootstrap_index),
+        }
+    }
+
     /// A copy in new device memory.
     pub fn deep_clone(&self) -> Self {
         let c = |t: &Tensor| t.copy();

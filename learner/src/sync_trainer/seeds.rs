@@ -217,11 +217,7 @@ impl<E: BatchEnv> SeedGroup<E> {
             let tr = &mut self.trainers[k];
             self.batch.write_back(k, &mut tr.agent)?;
             tr.evaluated_last = false;
-            let finite = tr.last_stats.as_ref().is_some_and(|s| {
-                [&s.rep_loss, &s.critic_loss]
-                    .iter()
-                    .all(|t| f64::try_from(*t).is_ok_and(f64::is_finite))
-            });
+            let finite = tr.last_stats.as_ref().is_some_and(UpdateStats::losses_finite);
             if !finite {
                 self.diverged[k] = true;
                 tracing::error!(

@@ -151,27 +151,24 @@ impl Round {
     /// One batched update of every seed that handed in a batch; the slots of seeds that
     /// left are computed on another seed's batch and never read.
     fn run_round(&mut self) {
-        let any = self.pending.iter().flatten().next().map(shallow).expect("a seed handed in");
-        let batches: Vec<Batch> =
-            self.pending.iter_mut().map(|p| p.take().unwrap_or_else(|| shallow(&any))).collect();
+        let any = self
+            .pending
+            .iter()
+            .flatten()
+            .next()
+            .map(Batch::shallow_clone)
+            .expect("a seed handed in");
+        let batches: Vec<Batch> = self
+            .pending
+            .iter_mut()
+            .map(|p| p.take().unwrap_or_else(|| any.shallow_clone()))
+            .collect();
         let stats = self.batch.update_on(&batches);
         for (k, st) in stats.into_iter().enumerate() {
             if !self.left[k] {
                 self.results[k] = Some(st);
             }
         }
-    }
-}
-
-fn shallow(b: &Batch) -> Batch {
-    Batch {
-        obs: b.obs.shallow_clone(),
-        action: b.action.shallow_clone(),
-        reward: b.reward.shallow_clone(),
-        valid: b.valid.shallow_clone(),
-        nstep_return: b.nstep_return.shallow_clone(),
-        bootstrap_discount: b.bootstrap_discount.shallow_clone(),
-        bootstrap_index: b.bootstrap_index.shallow_clone(),
     }
 }
 
@@ -255,11 +252,6 @@ impl SeedBackend {
         want_stats: bool,
         within: Option<Duration>,
     ) -> Result<Option<Option<Vec<(String, f64)>>>> {
-        if self.left {
-            // Out of the batch (cannot happen in a loop: `finished` follows the last
-            // update); the seed would train on alone, unbatched.
-            return self.inner.update(want_stats).map(Some);
-        }
         let batch = self.inner.agent.sample(&self.inner.replay)?;
         let Some(stats) = self.engine.update(self.k, batch, &self.beat, within)? else {
             return Ok(None);
@@ -268,7 +260,7 @@ impl SeedBackend {
         self.since_check += 1;
         if want_stats || self.since_check >= FINITE_CHECK_EVERY {
             self.since_check = 0;
-            if !Self::finite(&stats) {
+            if !stats.losses_finite() {
                 self.leave();
                 return Err(LearnerError::SeedBatch(format!(
                     "seed {}: the losses are no longer finite after {} updates; this seed \
@@ -283,10 +275,6 @@ impl SeedBackend {
             .then(|| stats.values().into_iter().map(|(k, v)| (k.to_string(), v)).collect());
         self.inner.last_stats = Some(stats);
         Ok(Some(values))
-    }
-
-    fn finite(st: &UpdateStats) -> bool {
-        [&st.rep_loss, &st.critic_loss].iter().all(|t| f64::try_from(*t).is_ok_and(f64::is_finite))
     }
 }
 
