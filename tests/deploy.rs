@@ -90,3 +90,10 @@ fn slurm_cancelled_run_resumes_from_its_checkpoint() {
     let work = workdir("slurm-preempt");
     run_script("slurm-e2e", &["preempt", env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);
 }
+
+#[test]
+fn slurm_hetjob_of_two_seeds_serves_each_seed_its_actors() {
+    let _one = SLURM.lock().unwrap_or_else(|e| e.into_inner());
+    let work = workdir("slurm-seeds");
+    run_script("slurm-e2e", &["seeds", env!("CARGO_BIN_EXE_iqrl"), work.to_str().unwrap()]);
+}

@@ -5,6 +5,8 @@
 # that was requeued and resumed.
 #   IQRL_RUN_DIR=runs/walker-walk-s1-slurm1234 sbatch --ntasks=16 deploy/slurm/actors.sbatch
 #   scancel <this job's id>          # scale back down
+# For a run of several seeds (submit --seeds) task i joins seed i mod S, so the extra
+# actors spread over the seeds (deploy/bin/actor-start).
 # Environment: IQRL_RUN_DIR (required), IQRL_ENVS (default 4), IQRL_HOME, IQRL_BIN as
 # in iqrl.sbatch.
 #SBATCH --job-name=iqrl-actors

@@ -20,6 +20,11 @@
 # Environment (exported to the job by sbatch):
 #   IQRL_TASK      (required for a new run) dm_control task, e.g. walker-walk
 #   IQRL_SEED      run seed (default 1)
+#   IQRL_SEEDS     instead, several seeds in one learner, e.g. 1,2,3 (`iqrl learner
+#                  --seeds`, their updates batched): the run directory is a group
+#                  (one s<seed>/ per seed, default $IQRL_RUNS/<task>-seeds1-2-3-slurm<jobid>),
+#                  there is one eval actor per seed and the train actor tasks are
+#                  spread over the seeds round-robin (task i serves seed i mod S)
 #   IQRL_SET       whitespace-separated SECTION.KEY=VALUE config overrides
 #   IQRL_CONFIG    a TOML config file
 #   IQRL_ENVS      environments per train actor (default 4)
@@ -59,13 +64,33 @@ bindir="$home/deploy/bin"
 [[ -x "$bindir/learner-start" ]] || die "$bindir/learner-start not found: set IQRL_HOME to the repository root"
 [[ "${SLURM_HET_SIZE:-1}" -ge 2 ]] || die "this is a heterogeneous job script (learner + actors): submit it whole, not with a single component"
 
-seed="${IQRL_SEED:-1}"
+seeds="${IQRL_SEEDS:-}"
+if [[ -n "$seeds" ]]; then
+  [[ "$seeds" =~ ^[0-9]+(,[0-9]+)*$ ]] || die "IQRL_SEEDS wants seeds separated by commas (e.g. 1,2,3), got '$seeds'"
+  [[ -z "${IQRL_SEED:-}" ]] || die "set IQRL_SEED (one seed) or IQRL_SEEDS (several), not both"
+  name="seeds${seeds//,/-}"
+else
+  export IQRL_SEED="${IQRL_SEED:-1}"
+  name="s$IQRL_SEED"
+fi
 if [[ -z "${IQRL_RUN_DIR:-}" ]]; then
   [[ -n "${IQRL_TASK:-}" ]] || die "set IQRL_TASK (a new run) or IQRL_RUN_DIR (resume a run)"
-  IQRL_RUN_DIR="${IQRL_RUNS:-$SLURM_SUBMIT_DIR/runs}/${IQRL_TASK}-s${seed}-slurm${SLURM_JOB_ID}"
+  IQRL_RUN_DIR="${IQRL_RUNS:-$SLURM_SUBMIT_DIR/runs}/${IQRL_TASK}-${name}-slurm${SLURM_JOB_ID}"
 fi
-export IQRL_RUN_DIR IQRL_SEED="$seed"
+export IQRL_RUN_DIR
 run_dir="$IQRL_RUN_DIR"
+# How many seeds the learner serves: those asked for, or those of the group being
+# resumed (its s<seed>/ directories), else one. Every seed needs a train actor: a seed
+# without one never stores a step, and the seeds' batched updates wait for it.
+n_seeds=1
+if [[ -n "$seeds" ]]; then
+  n_seeds=$(($(tr -cd , <<<"$seeds" | wc -c) + 1))
+elif [[ ! -f "$run_dir/config.toml" ]]; then
+  group=("$run_dir"/s[0-9]*/config.toml)
+  [[ -f "${group[0]}" ]] && n_seeds=${#group[@]}
+fi
+n_actors="${SLURM_NTASKS_HET_GROUP_1:-1}"
+[[ "$n_actors" -ge "$n_seeds" ]] || die "$n_seeds seeds but $n_actors train actor tasks: give every seed at least one (submit --actors)"
 share="$run_dir/deploy"          # what the actors read: learner URL and token
 mkdir -p "$share" "$run_dir/logs"
 rm -f "$share/learner.url"       # a stale address from an earlier start must not be used
@@ -98,6 +123,8 @@ learner_cpus="${SLURM_CPUS_PER_TASK_HET_GROUP_0:-1}"
 actor_cpus="${SLURM_CPUS_PER_TASK_HET_GROUP_1:-1}"
 tag="$SLURM_JOB_ID.$restarts"
 rm -f "$share/learner.pid" "$share/learner.addr" "$share/prometheus-targets.json"
+# With several seeds, seed k (in seed order) serves gRPC and metrics on the port + k:
+# a fixed IQRL_PORT or IQRL_METRICS_PORT takes that many ports from there.
 metrics_listen=""
 [[ -n "${IQRL_METRICS_PORT:-}" ]] && metrics_listen="0.0.0.0:$IQRL_METRICS_PORT"
 IQRL_LISTEN="0.0.0.0:${IQRL_PORT:-0}" IQRL_ADDR_FILE="$share/learner.addr" \
@@ -106,31 +133,50 @@ IQRL_LISTEN="0.0.0.0:${IQRL_PORT:-0}" IQRL_ADDR_FILE="$share/learner.addr" \
   --output="$run_dir/logs/learner-$tag.log" "$bindir/learner-start" &
 learner=$!
 
-# Ready when it has bound; give up if it exits first.
+# Ready when it has bound; give up if it exits first. The addr file is written once, whole:
+# "ADDR" for one seed, one "SEED ADDR" line per seed for several.
 for _ in $(seq 1 "${IQRL_LEARNER_WAIT_S:-600}"); do
   [[ -s "$share/learner.addr" ]] && break
   kill -0 "$learner" 2>/dev/null || { wait "$learner" || true; die "the learner exited before listening; see $run_dir/logs/learner-$tag.log"; }
   sleep 1
 done
 [[ -s "$share/learner.addr" ]] || die "the learner did not bind in time; see $run_dir/logs/learner-$tag.log"
-port="$(sed 's/.*://' "$share/learner.addr")"
-url="$scheme://$host:$port"
-echo "$url" >"$share/learner.url.tmp" && mv "$share/learner.url.tmp" "$share/learner.url"
+mapfile -t ports < <(awk '{print $NF}' "$share/learner.addr" | sed 's/.*://')
+mapfile -t seed_of < <(awk '{print (NF > 1) ? $1 : ""}' "$share/learner.addr")
+[[ ${#ports[@]} == "$n_seeds" ]] || die "the learner serves ${#ports[@]} seeds, $n_seeds expected; see $share/learner.addr"
+# The actors' file: one URL per line, in seed order (deploy/bin/actor-start picks its
+# line by task number).
+for p in "${ports[@]}"; do echo "$scheme://$host:$p"; done >"$share/learner.url.tmp"
+mv "$share/learner.url.tmp" "$share/learner.url"
 if [[ -n "$metrics_listen" ]]; then
-  # A file_sd_configs target: point Prometheus at RUN_DIR/deploy/prometheus-targets.json
+  # A file_sd_configs target per seed: point Prometheus at RUN_DIR/deploy/prometheus-targets.json
   # (or a glob over the runs) and it finds the learner wherever the job landed.
-  printf '[{"targets": ["%s:%s"], "labels": {"job": "iqrl-learner", "slurm_job_id": "%s", "run": "%s"}}]\n' \
-    "$host" "$IQRL_METRICS_PORT" "$SLURM_JOB_ID" "$(basename "$run_dir")" >"$share/prometheus-targets.json.tmp"
+  targets=()
+  for k in "${!ports[@]}"; do
+    label=""
+    [[ -n "${seed_of[$k]}" ]] && label="$(printf ', "seed": "%s"' "${seed_of[$k]}")"
+    targets+=("$(printf '{"targets": ["%s:%s"], "labels": {"job": "iqrl-learner", "slurm_job_id": "%s", "run": "%s"%s}}' \
+      "$host" "$((IQRL_METRICS_PORT + k))" "$SLURM_JOB_ID" "$(basename "$run_dir")" "$label")")
+  done
+  (IFS=,; echo "[${targets[*]}]") >"$share/prometheus-targets.json.tmp"
   mv "$share/prometheus-targets.json.tmp" "$share/prometheus-targets.json"
-  log "learner metrics at http://$host:$IQRL_METRICS_PORT/metrics"
+  log "learner metrics at http://$host:$IQRL_METRICS_PORT/metrics${seed_of[0]:+ (seed k: port + k)}"
 fi
-log "learner listening at $url; starting the eval actor and ${SLURM_NTASKS_HET_GROUP_1:-?} train actors"
+log "learner serving ${seed_of[*]:+seeds ${seed_of[*]} }at $(paste -sd' ' "$share/learner.url"); starting $n_seeds eval actor(s) and $n_actors train actors"
 
-IQRL_LEARNER="$url" IQRL_ROLE=eval IQRL_ENVS="${IQRL_EVAL_ENVS:-}" \
-  srun --het-group=0 --ntasks=1 --cpus-per-task=1 --overlap \
-  --output="$run_dir/logs/eval-$tag.log" "$bindir/actor-start" &
-evaluator=$!
-IQRL_LEARNER="$url" IQRL_ROLE=train IQRL_ENVS="${IQRL_ENVS:-4}" \
+export IQRL_LEARNER_FILE="$share/learner.url"
+unset IQRL_LEARNER
+evaluators=()
+for k in $(seq 0 $((n_seeds - 1))); do
+  out="$run_dir/logs/eval-$tag.log"
+  [[ $n_seeds -gt 1 ]] && out="$run_dir/logs/eval-$tag-s${seed_of[$k]}.log"
+  IQRL_ACTOR_INDEX="$k" IQRL_ROLE=eval IQRL_ENVS="${IQRL_EVAL_ENVS:-}" \
+    srun --het-group=0 --ntasks=1 --cpus-per-task=1 --overlap \
+    --output="$out" "$bindir/actor-start" &
+  evaluators+=($!)
+done
+# Task i of this step serves seed i mod n_seeds (actor-start reads SLURM_PROCID).
+IQRL_ROLE=train IQRL_ENVS="${IQRL_ENVS:-4}" \
   srun --het-group=1 --cpus-per-task="$actor_cpus" --kill-on-bad-exit=0 \
   --output="$run_dir/logs/actor-$tag-%t.log" "$bindir/actor-start" &
 actors=$!
@@ -159,11 +205,13 @@ rm -f "$share/learner.url" "$share/learner.pid" "$share/learner.addr" "$share/pr
 # moment, then end their steps.
 log "learner exited with status $rc; stopping the actors"
 for _ in $(seq 1 "${IQRL_ACTOR_GRACE_S:-20}"); do
-  kill -0 "$actors" 2>/dev/null || kill -0 "$evaluator" 2>/dev/null || break
+  alive=0
+  for p in "$actors" "${evaluators[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
+  [[ $alive == 1 ]] || break
   sleep 1
 done
-kill -TERM "$actors" "$evaluator" 2>/dev/null || true
-wait "$actors" "$evaluator" 2>/dev/null || true
+kill -TERM "$actors" "${evaluators[@]}" 2>/dev/null || true
+wait "$actors" "${evaluators[@]}" 2>/dev/null || true
 
 if [[ $requeue == 1 ]]; then
   log "requeueing job $SLURM_JOB_ID to resume from the last checkpoint"
