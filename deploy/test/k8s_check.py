@@ -17,6 +17,9 @@ import kubernetes_validate
 import yaml
 
 K8S_VERSION = "1.33.0"
+# The most seeds one learner serves whose ports (gRPC, health, metrics: each + k) the
+# manifests keep apart.
+MAX_SEEDS = 64
 
 
 def fail(msg):
@@ -58,8 +61,8 @@ def cross_check(docs, built):
     objs = [d for _, d in docs]
     learner = one(docs, "StatefulSet", "iqrl-learner")
     service = one(docs, "Service", "iqrl-learner")
-    actors = one(docs, "Deployment", "iqrl-actor")
-    one(docs, "Deployment", "iqrl-evaluator")
+    actors = one(docs, "StatefulSet", "iqrl-actor")
+    evaluator = one(docs, "StatefulSet", "iqrl-evaluator")
     one(docs, "Namespace", "iqrl")
 
     spec = learner["spec"]
@@ -84,6 +87,13 @@ def cross_check(docs, built):
         g = c.get(probe, {}).get("grpc")
         if not g or g["port"] != health_port:
             fail(f"the learner's {probe} must be a grpc probe on its health port")
+    # Several seeds (IQRL_SEEDS) serve seed k on each of these ports + k: the health and
+    # metrics ports must stay clear of the gRPC ports of up to MAX_SEEDS seeds.
+    grpc_port = int(env["IQRL_LISTEN"].rsplit(":", 1)[1])
+    metrics_port = int(env["IQRL_METRICS_LISTEN"].rsplit(":", 1)[1])
+    for name, p in (("health", health_port), ("metrics", metrics_port)):
+        if abs(p - grpc_port) < MAX_SEEDS:
+            fail(f"the learner's {name} port {p} is within {MAX_SEEDS} of its gRPC port {grpc_port}: seed k's ports (+ k) would collide")
     mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
     claims = [t["metadata"]["name"] for t in spec.get("volumeClaimTemplates", [])]
     if "runs" not in claims or "IQRL_RUNS" not in env_of(c):
@@ -98,10 +108,17 @@ def cross_check(docs, built):
     if service["spec"]["ports"][0]["targetPort"] not in ("grpc", c["ports"][0]["containerPort"]):
         fail("the learner Service does not target the gRPC port")
     url = f"https://{service['metadata']['name']}:{service['spec']['ports'][0]['port']}"
-    for dep in (actors, one(docs, "Deployment", "iqrl-evaluator")):
+    for dep in (actors, evaluator):
         (ac,) = dep["spec"]["template"]["spec"]["containers"]
         if env_of(ac).get("IQRL_LEARNER") != url:
             fail(f"{dep['metadata']['name']} must reach the learner at {url}")
+        # Pod i joins seed i mod S (actor-start): the index is the pod's ordinal.
+        idx = [e for e in ac.get("env", []) if e["name"] == "IQRL_ACTOR_INDEX"]
+        field = idx[0].get("valueFrom", {}).get("fieldRef", {}).get("fieldPath") if idx else None
+        if field != "metadata.labels['apps.kubernetes.io/pod-index']":
+            fail(f"{dep['metadata']['name']} must set IQRL_ACTOR_INDEX from the pod-index label (got {field})")
+        if dep["spec"].get("podManagementPolicy") != "Parallel":
+            fail(f"{dep['metadata']['name']} must start its pods in parallel (podManagementPolicy: Parallel)")
         if not env_of(ac).get("IQRL_TLS_CA"):
             fail(f"{dep['metadata']['name']} must check the learner's certificate (IQRL_TLS_CA)")
         for v in dep["spec"]["template"]["spec"]["volumes"]:
@@ -111,7 +128,7 @@ def cross_check(docs, built):
 
     # Prometheus: every pod asks to be scraped on the port its container serves metrics
     # on (IQRL_METRICS_LISTEN), named `metrics`.
-    for w in (learner, actors, one(docs, "Deployment", "iqrl-evaluator")):
+    for w in (learner, actors, evaluator):
         name, tmpl = w["metadata"]["name"], w["spec"]["template"]
         ann = tmpl["metadata"].get("annotations", {})
         (ct,) = tmpl["spec"]["containers"]
@@ -143,8 +160,8 @@ def cross_check(docs, built):
                     if ("ConfigMap", cm) not in names:
                         fail(f"{d['metadata']['name']} reads a missing ConfigMap {cm}")
         cms = [d for d in objs if d["kind"] == "ConfigMap"]
-        if len(cms) != 1 or not {"IQRL_TASK", "IQRL_RUN_NAME"} <= set(cms[0].get("data", {})):
-            fail("the build must hold one ConfigMap (run.env) with IQRL_TASK and IQRL_RUN_NAME")
+        if len(cms) != 1 or not {"IQRL_TASK", "IQRL_RUN_NAME", "IQRL_SEEDS"} <= set(cms[0].get("data", {})):
+            fail("the build must hold one ConfigMap (run.env) with IQRL_TASK, IQRL_RUN_NAME and IQRL_SEEDS")
         keys = sorted(sorted(d.get("data", {})) for d in objs if d["kind"] == "Secret")
         if keys != [["ca.pem", "tls.crt", "tls.key"], ["token"]]:
             fail(f"the build must hold the token Secret and the TLS Secret, found keys {keys}")
@@ -158,7 +175,7 @@ def check_pod_monitor(path, docs):
     if pm["metadata"].get("namespace") != "iqrl":
         fail(f"{path} must be in namespace iqrl")
     (expr,) = pm["spec"]["selector"]["matchExpressions"]
-    for kind, name in (("StatefulSet", "iqrl-learner"), ("Deployment", "iqrl-actor"), ("Deployment", "iqrl-evaluator")):
+    for kind, name in (("StatefulSet", "iqrl-learner"), ("StatefulSet", "iqrl-actor"), ("StatefulSet", "iqrl-evaluator")):
         labels = one(docs, kind, name)["spec"]["template"]["metadata"]["labels"]
         if expr["operator"] != "In" or labels.get(expr["key"]) not in expr["values"]:
             fail(f"{path} does not select the pods of {name}")

@@ -13,8 +13,8 @@ resources:
   - namespace.yaml
   - learner-service.yaml
   - learner-statefulset.yaml
-  - evaluator-deployment.yaml
-  - actor-deployment.yaml
+  - evaluator-statefulset.yaml
+  - actor-statefulset.yaml
 # The run: task, run directory name on the learner's volume, config overrides.
 configMapGenerator:
   - name: iqrl-run

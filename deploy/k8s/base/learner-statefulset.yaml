@@ -58,9 +58,11 @@ spec:
             - name: IQRL_TLS_KEY
               value: /etc/iqrl/tls/tls.key
             # The kubelet's gRPC probes speak neither TLS nor send the token: the health
-            # service alone, in plain text, on its own port.
+            # service alone, in plain text, on its own port. Far from 50051: with several
+            # seeds (IQRL_SEEDS) seed k serves gRPC on 50051 + k, health on 50151 + k and
+            # metrics on 9464 + k; the probes ask seed 1's (all seeds serve in one process).
             - name: IQRL_HEALTH_LISTEN
-              value: 0.0.0.0:50052
+              value: 0.0.0.0:50151
             # Prometheus metrics, plain HTTP (no token: they hold counts, no secrets).
             - name: IQRL_METRICS_LISTEN
               value: 0.0.0.0:9464
@@ -68,25 +70,25 @@ spec:
             - name: grpc
               containerPort: 50051
             - name: health
-              containerPort: 50052
+              containerPort: 50151
             - name: metrics
               containerPort: 9464
           # Ready = grpc.health.v1 answers SERVING for the learner's service (asked in
           # plaintext and without the token: the kubelet can send neither).
           readinessProbe:
             grpc:
-              port: 50052
+              port: 50151
               service: iqrl.v1.Learner
             periodSeconds: 5
             failureThreshold: 3
           startupProbe:
             grpc:
-              port: 50052
+              port: 50151
             periodSeconds: 5
             failureThreshold: 120
           livenessProbe:
             grpc:
-              port: 50052
+              port: 50151
             periodSeconds: 20
             failureThreshold: 6
           resources:

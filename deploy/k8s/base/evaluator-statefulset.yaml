@@ -1,19 +1,20 @@
-# The actor fleet: each pod steps IQRL_ENVS environments on CPU and streams to the
-# learner. Scale during a run with
-#   kubectl -n iqrl scale deployment/iqrl-actor --replicas=32
+# The eval-role actors: deterministic evaluation episodes whose returns the learner
+# writes to eval.csv. One per seed: with IQRL_SEEDS=1,2,3 in run.env set replicas to 3
+# (pod i evaluates seed i mod S).
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
-  name: iqrl-actor
+  name: iqrl-evaluator
 spec:
-  replicas: 8
+  replicas: 1
+  podManagementPolicy: Parallel
   selector:
     matchLabels:
-      app.kubernetes.io/name: iqrl-actor
+      app.kubernetes.io/name: iqrl-evaluator
   template:
     metadata:
       labels:
-        app.kubernetes.io/name: iqrl-actor
+        app.kubernetes.io/name: iqrl-evaluator
       annotations:
         prometheus.io/scrape: "true"
         prometheus.io/port: "9465"
@@ -24,7 +25,7 @@ spec:
         runAsUser: 1000
         runAsGroup: 1000
       containers:
-        - name: actor
+        - name: evaluator
           image: iqrl-actor
           command: ["/opt/iqrl/deploy/bin/actor-start"]
           envFrom:
@@ -32,11 +33,19 @@ spec:
                 name: iqrl-run
           env:
             - name: IQRL_ROLE
-              value: train
+              value: eval
+            - name: IQRL_ENVS
+              value: "1"
             - name: IQRL_LEARNER
               value: https://iqrl-learner:50051
             - name: IQRL_TOKEN_FILE
               value: /etc/iqrl/token/token
+            # The pod's ordinal (0, 1, ...): with several seeds (IQRL_SEEDS in run.env)
+            # pod i serves seed i mod S, at the learner's port + (i mod S).
+            - name: IQRL_ACTOR_INDEX
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.labels['apps.kubernetes.io/pod-index']
             # The CA that signed the learner's certificate (for the name iqrl-learner).
             - name: IQRL_TLS_CA
               value: /etc/iqrl/tls/ca.pem
@@ -48,10 +57,10 @@ spec:
               containerPort: 9465
           resources:
             requests:
-              cpu: "4"
-              memory: 4Gi
+              cpu: "1"
+              memory: 2Gi
             limits:
-              memory: 8Gi
+              memory: 4Gi
           volumeMounts:
             - name: token
               mountPath: /etc/iqrl/token
