@@ -143,6 +143,9 @@ fn draw_panel<DB: DrawingBackend>(
         .draw()?;
 
     let mut any = false;
+    // Everything drawn, in data coordinates, for placing the legend where it hides least.
+    let mut drawn: Vec<(f64, f64)> = Vec::new();
+    let mut labels: Vec<String> = Vec::new();
     for (i, (g, b)) in groups.iter().zip(&bands).enumerate() {
         if b.points.is_empty() {
             continue;
@@ -157,6 +160,10 @@ fn draw_panel<DB: DrawingBackend>(
         }
         let n_max = b.points.iter().map(|p| p.3).max().unwrap_or(0);
         let label = format!("{} ({} seed{})", g.label, n_max, if n_max == 1 { "" } else { "s" });
+        drawn.extend(b.points.iter().flat_map(|p| {
+            [(p.0, p.1), (p.0, (p.1 + p.2).min(y_max)), (p.0, (p.1 - p.2).max(0.0))]
+        }));
+        labels.push(label.clone());
         chart
             .draw_series(LineSeries::new(
                 b.points.iter().map(|p| (p.0, p.1)),
@@ -170,6 +177,8 @@ fn draw_panel<DB: DrawingBackend>(
     for (i, (method, points)) in refs.iter().enumerate() {
         any = true;
         let color = REF_COLORS[i % REF_COLORS.len()];
+        drawn.extend(points.iter().copied());
+        labels.push(format!("{method} (reference)"));
         chart
             .draw_series(LineSeries::new(points.iter().copied(), color.mix(0.6).stroke_width(1)))?;
         chart
@@ -180,7 +189,7 @@ fn draw_panel<DB: DrawingBackend>(
     if any {
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
+            .position(legend_corner(&drawn, &labels, (x_max, y_max), area.dim_in_pixel(), font_px))
             .label_font(("sans-serif", font_px))
             .background_style(WHITE.mix(0.85))
             .border_style(RGBColor(200, 200, 200))
@@ -194,6 +203,56 @@ fn draw_panel<DB: DrawingBackend>(
         ))?;
     }
     Ok(())
+}
+
+/// The corner of a panel whose legend box covers the fewest drawn points (curves and
+/// interval edges, in data coordinates, resampled along each segment so that a line
+/// crossing the box counts), the lower right on a tie. The box's size is estimated from
+/// the labels and the font, as a share of the panel.
+fn legend_corner(
+    drawn: &[(f64, f64)],
+    labels: &[String],
+    (x_max, y_max): (f64, f64),
+    (w_px, h_px): (u32, u32),
+    font_px: u32,
+) -> SeriesLabelPosition {
+    let chars = labels.iter().map(|l| l.chars().count()).max().unwrap_or(0) as f64;
+    let box_w = ((chars * 0.55 + 4.0) * font_px as f64 / w_px.max(1) as f64).min(1.0);
+    let box_h = ((labels.len() as f64 * 1.4 + 1.0) * font_px as f64 / h_px.max(1) as f64).min(1.0);
+    let mut dense: Vec<(f64, f64)> = Vec::with_capacity(drawn.len() * 8);
+    for pair in drawn.windows(2) {
+        let ((x0, y0), (x1, y1)) = (pair[0], pair[1]);
+        if x1 < x0 {
+            continue; // the next series starts here
+        }
+        dense.extend((0..8).map(|k| {
+            let t = k as f64 / 8.0;
+            (x0 + t * (x1 - x0), y0 + t * (y1 - y0))
+        }));
+    }
+    dense.extend(drawn.last().copied());
+    let hidden = |left: bool, low: bool| {
+        dense
+            .iter()
+            .filter(|(x, y)| {
+                let (fx, fy) = (x / x_max, y / y_max);
+                let in_x = if left { fx <= box_w } else { fx >= 1.0 - box_w };
+                let in_y = if low { fy <= box_h } else { fy >= 1.0 - box_h };
+                in_x && in_y
+            })
+            .count()
+    };
+    let corners = [
+        (SeriesLabelPosition::LowerRight, false, true),
+        (SeriesLabelPosition::UpperLeft, true, false),
+        (SeriesLabelPosition::LowerLeft, true, true),
+        (SeriesLabelPosition::UpperRight, false, false),
+    ];
+    corners
+        .into_iter()
+        .min_by_key(|&(_, left, low)| hidden(left, low))
+        .map(|(pos, _, _)| pos)
+        .unwrap_or(SeriesLabelPosition::LowerRight)
 }
 
 /// The points at or below `x_max` (plus a hair, for float noise in the CSVs).
@@ -227,5 +286,26 @@ mod tests {
         assert_eq!(within(&peers, 100_000.0), vec![(100_000.0, 962.0)]);
         assert_eq!(within(&peers, 99_999.0), vec![]);
         assert_eq!(within(&peers, 2e6).len(), 3);
+    }
+
+    #[test]
+    fn the_legend_goes_where_the_curves_are_not() {
+        let labels = vec!["a run (3 seeds)".to_string()];
+        let place = |curve: &[(f64, f64)]| {
+            format!("{:?}", legend_corner(curve, &labels, (100.0, 100.0), (500, 400), 12))
+        };
+        // A learning curve rising from the lower left to the upper right leaves the
+        // lower right free, the first corner in the order of preference.
+        let rising: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect();
+        assert_eq!(place(&rising), "LowerRight");
+        // A curve along the bottom (an active codebook of ~5%) leaves the upper corners.
+        let low: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 * 10.0, 5.0)).collect();
+        assert_eq!(place(&low), "UpperLeft");
+        // A flat curve at the top leaves the lower corners.
+        let high: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 * 10.0, 95.0)).collect();
+        assert_eq!(place(&high), "LowerRight");
+        // A segment crossing the lower-right box counts even without a point inside.
+        let crossing = [(0.0, 50.0), (100.0, 0.0), (0.0, 95.0), (40.0, 95.0)];
+        assert_ne!(place(&crossing), "LowerRight");
     }
 }
