@@ -296,7 +296,8 @@ mod tests {
         };
         // A learning curve rising from the lower left to the upper right leaves the
         // lower right free, the first corner in the order of preference.
-        let rising: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect();
+        let rising: Vec<(f64, f64)> =
+            (0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect();
         assert_eq!(place(&rising), "LowerRight");
         // A curve along the bottom (an active codebook of ~5%) leaves the upper corners.
         let low: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 * 10.0, 5.0)).collect();
