@@ -48,29 +48,24 @@ pub struct Batch {
 impl Batch {
     /// The same tensors (no copy).
     pub fn shallow_clone(&self) -> Self {
-        let c = |t: &Tensor| t.shallow_clone();
-        Self {
-            obs: c(&self.obs),
-            action: c(&self.action),
-            reward: c(&self.reward),
-            valid: c(&self.valid),
-            nstep_return: c(&self.nstep_return),
-            bootstrap_discount: c(&self.bootstrap_discount),
-            bootstrap_index: c(&self.bootstrap_index),
-        }
+        self.map(Tensor::shallow_clone)
     }
 
     /// A copy in new device memory.
     pub fn deep_clone(&self) -> Self {
-        let c = |t: &Tensor| t.copy();
+        self.map(Tensor::copy)
+    }
+
+    /// The batch of `f` applied to each tensor.
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Self {
         Self {
-            obs: c(&self.obs),
-            action: c(&self.action),
-            reward: c(&self.reward),
-            valid: c(&self.valid),
-            nstep_return: c(&self.nstep_return),
-            bootstrap_discount: c(&self.bootstrap_discount),
-            bootstrap_index: c(&self.bootstrap_index),
+            obs: f(&self.obs),
+            action: f(&self.action),
+            reward: f(&self.reward),
+            valid: f(&self.valid),
+            nstep_return: f(&self.nstep_return),
+            bootstrap_discount: f(&self.bootstrap_discount),
+            bootstrap_index: f(&self.bootstrap_index),
         }
     }
 
