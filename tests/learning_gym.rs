@@ -14,8 +14,10 @@
 //! 50); a single dip does not fail a run that balances otherwise (the distributed run,
 //! whose timing is not reproducible, has held 1000 from 3.1k env steps, dipped to 271 at
 //! 13.1k and held 1000 again at 16.1k). Once the pole is held an episode lasts 1000 steps,
-//! and evaluations every 10 episodes come every 10k env steps; the distributed run
-//! evaluates every 4 episodes, and the test looks at a mean, not at each evaluation.
+//! so both runs evaluate every 4 episodes (every ~4k env steps once balancing): with
+//! evaluations every 10 episodes a synchronous run that balanced for good from 5.5k env
+//! steps had only one evaluation in its second half. The test looks at a mean, not at
+//! each evaluation.
 //! These are regression tests of one seed each, not statements about the method's average.
 //!
 //! Why n-step 3: with one-step targets (the preset's n = 1) neither iQRL nor a plain TD3
@@ -42,7 +44,7 @@ const LOCAL_STEPS: u32 = 16_000;
 const SMALL: &[&str] = &[
     "td3.n_step=3",
     "train.random_episodes=20",
-    "train.eval_every_episodes=10",
+    "train.eval_every_episodes=4",
     "train.eval_episodes=5",
     "explore.decay_episodes=30",
     "train.checkpoint_every_episodes=0",
@@ -110,9 +112,6 @@ fn local_run_learns_inverted_pendulum_with_two_envs_ending_apart() {
     c.arg(LOCAL_STEPS.to_string());
     c.arg("--run-dir").arg(&run).args(["--progress-every", "30"]);
     set_all(&mut c, SMALL_AGENT, SMALL);
-    // Evaluations every ~4k env steps once balancing (1000-step episodes), so the second
-    // half has several.
-    c.args(["--set", "train.eval_every_episodes=4"]);
     let out = c.output().unwrap();
     let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap_or_default();
     assert!(out.status.success(), "{}\n{log}", String::from_utf8_lossy(&out.stdout));

@@ -10,9 +10,9 @@
 //! rate limiters interleave differently from run to run, so this is an outcome, not one
 //! fixed trajectory.
 //!
-//! Measured (2026-12-18, 2-core AMD EPYC, another training run beside it): outcomes 703,
-//! 537, 575 (mean 605), against 599 for the synchronous group and 626 for three separate
-//! runs in `tests/learning_seeds.rs`. About 10 min of both cores.
+//! Measured (2026-12-18, 2-core AMD EPYC): under the default loss sign, `as_printed`,
+//! outcomes 652, 604, 768 (mean 675); under `negative_cosine` (the default before, another
+//! training run beside it) 703, 537, 575 (mean 605). About 5 min of both cores alone.
 
 use std::path::Path;
 use std::process::Command;

@@ -12,9 +12,11 @@
 //! order, so the trajectories part slowly from the first update on
 //! (`tests/train_seeds.rs` checks what is equal).
 //!
-//! Measured (2026-12-18, 2-core AMD EPYC): outcomes of the group 600, 630, 568 (mean 599),
-//! of the three runs 649, 628, 600 (mean 626); the untrained policy scores 208-294 at
-//! 2 000 env steps. About 12 min of both cores.
+//! Measured (2026-12-18, 2-core AMD EPYC), under the default loss sign `as_printed`:
+//! outcomes of the group 837, 414, 619 (mean 624), of the three runs 761, 385, 592 (mean
+//! 579); under `negative_cosine` (the default before) the group 600, 630, 568 (mean 599),
+//! the runs 649, 628, 600 (mean 626). The untrained policy scores 208-294 at 2 000 env
+//! steps. About 11 min of both cores.
 
 use std::path::Path;
 use std::process::Command;

@@ -10,7 +10,8 @@
 //!   method stopped learning on average. Measured with the orthogonal initialisation
 //!   (the default until 2026-12-17): 649 at 12 000 steps (the untrained policy scores
 //!   ~160-310); 4 min 42 s wall (1 min 46 s CPU) on the shared 2-core VM under load 5-8.
-//!   It passes with `torch_default`, the default now, too.
+//!   It passes with `torch_default`, the default since 2026-12-17, too, and with the
+//!   loss sign `as_printed`, the default since 2026-12-18 (836 at 16 000 steps).
 //! - The same seed gives the same eval.csv on CPU; at the start of training with FSQ
 //!   (the row written before the first update) the diagnostic batch, as many latents as
 //!   the latent has entries, has full numerical rank, and the rank with the authors'

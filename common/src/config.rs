@@ -212,7 +212,8 @@ pub struct EncoderConfig {
     pub horizon: usize,
     /// Gradient-norm clip over encoder and dynamics parameters.
     pub grad_clip: f64,
-    /// Sign convention of Eq. (5); see README "Loss sign" for why the default is what it is.
+    /// Sign convention of Eq. (5): `as_printed` (the default) or `negative_cosine`; see
+    /// README "Loss sign" for why the default is what it is.
     pub loss_sign: LossSign,
     /// Weight initialisation of the encoder: `torch_default` (what the authors' code runs,
     /// and learned cartpole-balance faster here; the default) or `orthogonal` (paper
@@ -398,7 +399,7 @@ impl Default for EncoderConfig {
             gamma_rep: 0.9,
             horizon: 5,
             grad_clip: 20.0,
-            loss_sign: LossSign::NegativeCosine,
+            loss_sign: LossSign::AsPrinted,
             init: Init::TorchDefault,
             target: TargetEncoder::Ema,
             reward_head: false,

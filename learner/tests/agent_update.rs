@@ -181,7 +181,7 @@ fn fast_update_equals_plain_update_ablations() {
     let mut c = small_cfg();
     c.td3.n_step = 3;
     c.td3.num_critics = 3;
-    c.encoder.loss_sign = LossSign::AsPrinted;
+    c.encoder.loss_sign = LossSign::NegativeCosine;
     c.encoder.reward_head = true;
     c.encoder.projection_head = true;
     c.td3.actor_q = ActorQ::Mean;
@@ -342,7 +342,7 @@ fn consistency_loss_ignores_observations_after_the_end() {
     let _ = obs3.narrow(1, 2, 1).fill_(5.0);
     let (l2, _) = a.representation_loss(&mk(obs3, action.copy())).unwrap();
     assert!(f64::try_from((&l0 - &l2).abs()).unwrap() > 1e-4);
-    // With the negative-cosine sign the loss is minus the weighted mean cosine:
+    // With the default sign (as printed) the loss is the weighted mean cosine:
     // two valid steps, weights 1 and 0.9, each cosine in [-1, 1].
     let v = f64::try_from(&l0).unwrap();
     assert!(v.abs() <= 1.9 + 1e-6, "{v}");

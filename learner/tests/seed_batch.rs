@@ -129,7 +129,7 @@ fn each_seed_clips_its_own_gradient_norm() {
 fn the_batch_follows_the_settings_that_shape_the_update() {
     let mut cfg = small_cfg();
     cfg.encoder.quantize = false;
-    cfg.encoder.loss_sign = LossSign::AsPrinted;
+    cfg.encoder.loss_sign = LossSign::NegativeCosine;
     cfg.td3.n_step = 3;
     cfg.td3.actor_q = ActorQ::Mean;
     cfg.td3.critic_target_update = CriticTargetUpdate::WithActor;

@@ -88,7 +88,7 @@ mod tests {
     }
 
     /// B = 2, H = 2: per-step means (0.5 + 1) / 2 = 0.75 and (0.2 + 0 masked) / 2 = 0.1;
-    /// weights 1, 0.9: sum 0.75 + 0.09 = 0.84, negated by the default sign.
+    /// weights 1, 0.9: sum 0.75 + 0.09 = 0.84, as printed; negated by `NegativeCosine`.
     #[test]
     fn consistency_weights_masks_and_signs() {
         let cos = t(&[0.5, 0.2, 1.0, -0.7], &[2, 2]);
