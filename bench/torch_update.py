@@ -4,7 +4,8 @@
 
 Eager PyTorch, one update, in the order of the paper's Algorithm 1:
 1. the representation loss Eq. (5) over an H-step latent rollout against the momentum
-   (EMA) encoder, AdamW (PyTorch's default weight decay 0.01), gradient norm clipped
+   (EMA) encoder, signed as printed (minimise +sum_h 0.9^h mean_b cos, the default of
+   ours and the authors' code) or, with `--loss-sign negative_cosine`, minimise -sum, AdamW (PyTorch's default weight decay 0.01), gradient norm clipped
    at 20, then the EMA step of the momentum encoder;
 2. the critic loss Eq. (6): n-step target with target-policy smoothing, the minimum of
    the two target critics, Adam, then the Polyak step of the target critics;
@@ -19,7 +20,7 @@ q / floor(L/2).
 
 Usage: python bench/torch_update.py [--device cpu|cuda] [--obs 24 --act 6 --latent 512]
        [--hidden 512,512] [--enc-hidden 256] [--updates 50] [--warmup 5] [--threads N]
-       [--autocast bf16] [--serve]
+       [--autocast bf16] [--loss-sign as_printed|negative_cosine] [--serve]
 With --autocast bf16 each update runs under `torch.autocast(device, torch.bfloat16)`,
 PyTorch's own mixed precision (the second peer of `iqrl bench learner --peer-autocast`).
        python bench/torch_update.py --oracle DIR
@@ -27,7 +28,7 @@ Prints one line: `torch_update updates_per_s=<x> device=<d> obs=.. act=.. latent
 With --serve (how `iqrl bench learner --peer` drives it, alternating rounds with its own),
 it warms up, prints `ready`, then for each line `N` read from stdin times N updates and
 prints that line again; it exits at end of input.
-With --oracle it reads sizes from DIR/spec.json and networks, batches and noise from
+With --oracle it reads sizes and the loss sign from DIR/spec.json and networks, batches and noise from
 DIR/in.safetensors (both written by the oracle test), runs one update per batch and
 writes the parameters after them and the losses of each update to DIR/out.safetensors
 (needs the `safetensors` package).
@@ -78,8 +79,12 @@ class FSQ(nn.Module):
 
 class IQRL(nn.Module):
     def __init__(self, obs, act, latent, levels, horizon, n_step, device,
-                 enc_hidden=(256,), hidden=(512, 512), low=None, high=None):
+                 enc_hidden=(256,), hidden=(512, 512), low=None, high=None,
+                 loss_sign="as_printed"):
         super().__init__()
+        if loss_sign not in ("as_printed", "negative_cosine"):
+            raise ValueError(f"loss_sign {loss_sign!r}: expected as_printed or negative_cosine")
+        self.rep_sign = 1.0 if loss_sign == "as_printed" else -1.0
         self.d, self.c = latent, len(levels)
         z = latent * self.c
         self.enc = mlp(obs, list(enc_hidden), z)
@@ -125,7 +130,8 @@ class IQRL(nn.Module):
         bootstrap observation in 0..L; noise [B, A] standard normal (drawn if None)."""
         self.step += 1
         # Eq. (5): latent consistency over H steps against the momentum encoder,
-        # minimising -sum_h 0.9^h mean_b cos (the predictions move towards the targets).
+        # minimising s * sum_h 0.9^h mean_b cos: s = +1 as printed, -1 for the negative
+        # cosine (the predictions move towards the targets).
         z = self.encode(self.enc, obs[0])
         with torch.no_grad():
             tgt = self.encode(self.enc_tgt, obs[1 : self.h + 1])
@@ -134,7 +140,7 @@ class IQRL(nn.Module):
             x = z + self.dyn(torch.cat([z, act[h]], -1))
             z = self.fsq(x.view(*x.shape[:-1], self.d, self.c)).flatten(-2)
             cos = F.cosine_similarity(z, tgt[h], dim=-1)
-            rep = rep - (0.9**h) * (cos * valid[h]).mean()
+            rep = rep + self.rep_sign * (0.9**h) * (cos * valid[h]).mean()
         self.opt_rep.zero_grad(set_to_none=True)
         rep.backward()
         nn.utils.clip_grad_norm_(list(self.enc.parameters()) + list(self.dyn.parameters()), 20.0)
@@ -230,7 +236,8 @@ def oracle(folder):
     tensors = load_file(f"{folder}/in.safetensors")
     torch.manual_seed(0)
     m = IQRL(meta["obs"], meta["act"], meta["latent"], meta["levels"], meta["horizon"],
-             meta["n_step"], "cpu", meta["enc_hidden"], meta["hidden"], meta["low"], meta["high"])
+             meta["n_step"], "cpu", meta["enc_hidden"], meta["hidden"], meta["low"], meta["high"],
+             meta["loss_sign"])
     mapping = _mapping(m, meta["enc_hidden"], meta["hidden"])
     with torch.no_grad():
         for name, get in mapping:
@@ -268,6 +275,7 @@ def main():
     ap.add_argument("--hidden", default="512,512", help="hidden sizes of dynamics, actor, critics")
     ap.add_argument("--enc-hidden", default="256", help="hidden sizes of the encoder")
     ap.add_argument("--autocast", choices=["none", "bf16"], default="none")
+    ap.add_argument("--loss-sign", choices=["as_printed", "negative_cosine"], default="as_printed")
     ap.add_argument("--serve", action="store_true")
     ap.add_argument("--oracle", metavar="DIR")
     a = ap.parse_args()
@@ -280,7 +288,7 @@ def main():
     torch.manual_seed(0)
     sizes = lambda text: [int(v) for v in text.split(",") if v]
     agent = IQRL(a.obs, a.act, a.latent, [8, 8], a.horizon, a.n_step, dev,
-                 sizes(a.enc_hidden), sizes(a.hidden))
+                 sizes(a.enc_hidden), sizes(a.hidden), loss_sign=a.loss_sign)
     if a.autocast == "bf16":
         plain_update = agent.update
 

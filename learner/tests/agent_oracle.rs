@@ -3,13 +3,14 @@
 //! `torch.optim.AdamW`/`Adam` and `clip_grad_norm_`), run by the venv's Python. From
 //! identical weights, batches and smoothing noise, two updates (the second with the
 //! actor step) give the same three losses and the same parameters of every network,
-//! online and target, to 1e-5.
+//! online and target, to 1e-5; under both signs of Eq. (5) (`encoder.loss_sign`).
 
 mod support;
 
 use std::path::PathBuf;
 use std::process::Command;
 
+use iqrl_common::config::{Config, LossSign};
 use iqrl_learner::agent::Agent;
 use iqrl_learner::replay::Batch;
 use rand::SeedableRng;
@@ -41,7 +42,20 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
 #[test]
 fn two_updates_equal_the_plain_pytorch_update() {
     let _guard = lock();
+    let cfg = small_cfg();
+    assert_eq!(cfg.encoder.loss_sign, LossSign::AsPrinted, "the default sign");
+    two_updates_equal_the_oracle(cfg);
+}
+
+#[test]
+fn two_updates_equal_the_plain_pytorch_update_under_the_negative_cosine() {
+    let _guard = lock();
     let mut cfg = small_cfg();
+    cfg.encoder.loss_sign = LossSign::NegativeCosine;
+    two_updates_equal_the_oracle(cfg);
+}
+
+fn two_updates_equal_the_oracle(mut cfg: Config) {
     // The oracle's shapes: encoder [enc], dynamics, actor and critics [hidden].
     cfg.encoder.latent_dim = 16;
     cfg.encoder.mlp_dims = vec![32];
@@ -91,7 +105,7 @@ fn two_updates_equal_the_plain_pytorch_update() {
         "levels": cfg.encoder.fsq_levels, "horizon": cfg.encoder.horizon,
         "n_step": cfg.td3.n_step, "enc_hidden": cfg.encoder.mlp_dims,
         "hidden": cfg.td3.mlp_dims, "low": d.action_low, "high": d.action_high,
-        "updates": batches.len(),
+        "updates": batches.len(), "loss_sign": cfg.encoder.loss_sign,
     });
     std::fs::write(dir.path().join("spec.json"), spec.to_string()).unwrap();
     let bytes = iqrl_common::weights::encode_named(&named).unwrap();
