@@ -25,8 +25,10 @@
 //! back to episodes of about 50 steps, while the critics' values are still rising
 //! (BENCHMARKS.md, "InvertedPendulum: lasting learning needs n-step targets"). With
 //! n = 3, seed 1 balances for good within 10k env steps in both modes and under both
-//! initialisations; the distributed run gets 16k env steps for the margin its
-//! unreproducible timing needs.
+//! initialisations (measured under the loss sign `negative_cosine`; under `as_printed`,
+//! the default since 2026-12-18, the synchronous run held every episode to the limit
+//! from 5.5k env steps, and both runs of this test pass); the distributed run gets 16k
+//! env steps for the margin its unreproducible timing needs.
 
 use std::path::Path;
 use std::process::Command;
