@@ -5,8 +5,9 @@
 Eager PyTorch, one update, in the order of the paper's Algorithm 1:
 1. the representation loss Eq. (5) over an H-step latent rollout against the momentum
    (EMA) encoder, signed as printed (minimise +sum_h 0.9^h mean_b cos, the default of
-   ours and the authors' code) or, with `--loss-sign negative_cosine`, minimise -sum, AdamW (PyTorch's default weight decay 0.01), gradient norm clipped
-   at 20, then the EMA step of the momentum encoder;
+   ours and the authors' code) or, with `--loss-sign negative_cosine`, minimise -sum;
+   AdamW (PyTorch's default weight decay 0.01), gradient norm clipped at 20, then the
+   EMA step of the momentum encoder;
 2. the critic loss Eq. (6): n-step target with target-policy smoothing, the minimum of
    the two target critics, Adam, then the Polyak step of the target critics;
 3. every second update the actor loss Eq. (7) (minimum of the two critics), Adam, then
@@ -28,8 +29,8 @@ Prints one line: `torch_update updates_per_s=<x> device=<d> obs=.. act=.. latent
 With --serve (how `iqrl bench learner --peer` drives it, alternating rounds with its own),
 it warms up, prints `ready`, then for each line `N` read from stdin times N updates and
 prints that line again; it exits at end of input.
-With --oracle it reads sizes and the loss sign from DIR/spec.json and networks, batches and noise from
-DIR/in.safetensors (both written by the oracle test), runs one update per batch and
+With --oracle it reads sizes and the loss sign from DIR/spec.json and networks, batches
+and noise from DIR/in.safetensors (both written by the oracle test), runs one update per batch and
 writes the parameters after them and the losses of each update to DIR/out.safetensors
 (needs the `safetensors` package).
 """
