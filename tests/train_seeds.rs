@@ -4,8 +4,8 @@
 //! ordinary run directory per seed. Before any update a seed's evaluation rows are
 //! exactly the rows of a single-seed run with that seed (the same weights, environments
 //! and generators); its first logged updates (`train.csv`) equal the single-seed run's to
-//! float tolerance; the two seeds are different agents. `iqrl train --resume GROUP_DIR` continues every seed, and bad
-//! `--seeds` requests are refused by name.
+//! float tolerance; the two seeds are different agents. `iqrl train --resume GROUP_DIR`
+//! continues every seed, and bad `--seeds` requests are refused by name.
 
 use std::path::Path;
 use std::process::Command;
@@ -80,9 +80,12 @@ fn each_seed_of_a_group_is_a_single_seed_run_directory_and_the_group_resumes() {
     assert_eq!(g[..2], one[..2], "header and the start-of-training row of seed 3");
     // Its updates are seed 3's updates alone, to float tolerance (the same batches and
     // random numbers, summed in another order by the batched products): every logged
-    // update of the 500 after the first episode, and the evaluation after them. (The
-    // second episode is collected by policies 1e-5 apart, so its replays differ and the
-    // two runs part from there, as any two float orders do.)
+    // update of the 500 after the first episode. (The second episode is collected by
+    // policies 1e-5 apart, so its replays differ and the two runs part from there, as any
+    // two float orders do. The evaluation after those updates is not compared: 1000
+    // closed-loop steps of two such policies end a few percent apart, e.g. returns of
+    // 347.3 and 343.9, and its diagnostics are counts on a replay batch that holds the
+    // second episode.)
     let close = |what: &str, names: &[String], a: &[f64], b: &[f64]| {
         for ((name, x), y) in names.iter().zip(a).zip(b) {
             let tol = 1e-3 * (1.0 + x.abs().max(y.abs()));
@@ -95,8 +98,6 @@ fn each_seed_of_a_group_is_a_single_seed_run_directory_and_the_group_resumes() {
     for (i, (a, b)) in g.iter().zip(&one).enumerate().skip(1).take(500 / 25) {
         close(&format!("train row {i}"), &g[0].0, &a.1, &b.1);
     }
-    let (g, one) = (csv_rows(&s3.join("eval.csv")), csv_rows(&single.join("eval.csv")));
-    close("eval at 2000 env steps", &g[0].0, &g[2].1, &one[2].1);
     // After updates the seeds are different agents.
     assert_ne!(lines(&s3.join("eval.csv"))[4], lines(&s4.join("eval.csv"))[4]);
 
