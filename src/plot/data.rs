@@ -132,8 +132,14 @@ fn ignored(key: &str) -> bool {
     key == "train.seed"
         || key == "train.task"
         || key == "train.env_steps"
+        // When the learner stops; `iqrl local` sets it, `iqrl learner` does not.
+        || key == "distributed.wait_final_eval"
         || key.starts_with("system.")
 }
+
+/// The pseudo-setting that tells a synchronous run (`iqrl train`) from a distributed one
+/// (a learner service, which writes `status.json` into its run directory).
+pub const MODE_KEY: &str = "mode";
 
 impl Run {
     /// Loads a run directory (its config.toml, eval.csv and, if present, train.csv).
@@ -144,6 +150,14 @@ impl Run {
         let mut settings = BTreeMap::new();
         flatten("", &value, &mut settings);
         settings.retain(|k, _| !ignored(k));
+        // A synchronous run's `distributed.*` settings have no effect on it, so they
+        // neither split it from nor label it against a distributed run.
+        let distributed = dir.join("status.json").is_file();
+        if !distributed {
+            settings.retain(|k, _| !k.starts_with("distributed."));
+        }
+        let mode = if distributed { "distributed" } else { "synchronous" };
+        settings.insert(MODE_KEY.to_string(), mode.to_string());
         if !run.eval_csv().is_file() {
             bail!("{} has no eval.csv yet (no evaluation has finished)", dir.display());
         }
@@ -250,23 +264,31 @@ pub fn group(runs: Vec<Run>) -> Vec<Group> {
                 None => variants.push((r.settings.clone(), vec![r])),
             }
         }
-        // Keys whose value is not the same in every variant of this task.
-        let differing: Vec<&String> = variants[0]
-            .0
-            .keys()
-            .filter(|k| variants.iter().any(|(s, _)| s.get(*k) != variants[0].0.get(*k)))
+        // Keys that two variants of this task both have with different values. A key
+        // only some variants have (a distributed setting beside a synchronous run) labels
+        // only those that have it.
+        let mut keys: Vec<&String> = variants.iter().flat_map(|(s, _)| s.keys()).collect();
+        keys.sort();
+        keys.dedup();
+        let differing: Vec<&String> = keys
+            .into_iter()
+            .filter(|k| {
+                let mut values = variants.iter().filter_map(|(s, _)| s.get(*k));
+                let first = values.next();
+                values.any(|v| Some(v) != first)
+            })
             .collect();
         let labels: Vec<String> = variants
             .iter()
             .map(|(s, _)| {
-                if differing.is_empty() {
+                let parts: Vec<String> = differing
+                    .iter()
+                    .filter_map(|k| s.get(*k).map(|v| format!("{k}={v}")))
+                    .collect();
+                if parts.is_empty() {
                     "iQRL".to_string()
                 } else {
-                    differing
-                        .iter()
-                        .map(|k| format!("{k}={}", s.get(*k).map_or("-", String::as_str)))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    parts.join(", ")
                 }
             })
             .collect();
@@ -398,6 +420,53 @@ mod tests {
                 .collect(),
         };
         assert_eq!(table.xy("env_step", "return_mean"), vec![(10.0, 1.0), (20.0, 7.0)]);
+    }
+
+    fn run(settings: &[(&str, &str)]) -> Run {
+        Run {
+            task: "cartpole-balance".into(),
+            settings: settings.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+            eval_return: vec![(1000.0, 1.0)],
+            rank: Vec::new(),
+            rank_column: None,
+            codebook: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn variants_are_labelled_by_the_settings_they_both_have() {
+        let sync = [("mode", "synchronous"), ("td3.n_step", "3")];
+        let dist = [
+            ("mode", "distributed"),
+            ("td3.n_step", "3"),
+            ("distributed.publish_every_updates", "8"),
+        ];
+        let dist_16 = [
+            ("mode", "distributed"),
+            ("td3.n_step", "3"),
+            ("distributed.publish_every_updates", "16"),
+        ];
+        // Two seeds of one setting are one variant.
+        let groups = group(vec![run(&sync), run(&sync)]);
+        assert_eq!(
+            groups.iter().map(|g| (g.label.as_str(), g.runs.len())).collect::<Vec<_>>(),
+            [("iQRL", 2)]
+        );
+        // A synchronous run beside a distributed one: the mode tells them apart, and the
+        // distributed setting the synchronous run lacks does not label it.
+        let labels = |g: Vec<Group>| g.into_iter().map(|g| g.label).collect::<Vec<_>>();
+        assert_eq!(
+            labels(group(vec![run(&sync), run(&dist)])),
+            ["mode=synchronous", "mode=distributed"]
+        );
+        assert_eq!(
+            labels(group(vec![run(&dist), run(&sync), run(&dist_16)])),
+            [
+                "distributed.publish_every_updates=8, mode=distributed",
+                "mode=synchronous",
+                "distributed.publish_every_updates=16, mode=distributed"
+            ]
+        );
     }
 
     #[test]
