@@ -108,6 +108,10 @@ impl RunDir {
     pub fn train_csv(&self) -> PathBuf {
         self.root.join("train.csv")
     }
+    /// `status.json`: a learner service's progress; only distributed runs have it.
+    pub fn status_json(&self) -> PathBuf {
+        self.root.join("status.json")
+    }
     /// `checkpoints/`.
     pub fn checkpoints_dir(&self) -> PathBuf {
         self.root.join("checkpoints")

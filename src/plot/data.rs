@@ -139,7 +139,7 @@ fn ignored(key: &str) -> bool {
 
 /// The pseudo-setting that tells a synchronous run (`iqrl train`) from a distributed one
 /// (a learner service, which writes `status.json` into its run directory).
-pub const MODE_KEY: &str = "mode";
+const MODE_KEY: &str = "mode";
 
 impl Run {
     /// Loads a run directory (its config.toml, eval.csv and, if present, train.csv).
@@ -152,7 +152,7 @@ impl Run {
         settings.retain(|k, _| !ignored(k));
         // A synchronous run's `distributed.*` settings have no effect on it, so they
         // neither split it from nor label it against a distributed run.
-        let distributed = dir.join("status.json").is_file();
+        let distributed = run.status_json().is_file();
         if !distributed {
             settings.retain(|k, _| !k.starts_with("distributed."));
         }
@@ -267,9 +267,8 @@ pub fn group(runs: Vec<Run>) -> Vec<Group> {
         // Keys that two variants of this task both have with different values. A key
         // only some variants have (a distributed setting beside a synchronous run) labels
         // only those that have it.
-        let mut keys: Vec<&String> = variants.iter().flat_map(|(s, _)| s.keys()).collect();
-        keys.sort();
-        keys.dedup();
+        let keys: std::collections::BTreeSet<&String> =
+            variants.iter().flat_map(|(s, _)| s.keys()).collect();
         let differing: Vec<&String> = keys
             .into_iter()
             .filter(|k| {

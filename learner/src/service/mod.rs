@@ -119,7 +119,7 @@ impl Settings {
                 protocol_version: PROTOCOL_VERSION,
                 ..Default::default()
             },
-            status_path: run.as_ref().map(|r| r.root().join("status.json")),
+            status_path: run.as_ref().map(RunDir::status_json),
             journal_dir: run.as_ref().filter(|_| d.durable_acks).map(RunDir::checkpoints_dir),
             max_actors: d.max_actors,
             heartbeat: Default::default(),
