@@ -1,6 +1,7 @@
 //! `iqrl local` whose only train actor dies mid-run (SIGKILL from outside): instead of
 //! waiting for ever on a learner that gets no data, it stops the learner (which writes
-//! its final checkpoint) and exits with an error that names the actor and its logs.
+//! its final checkpoint) and exits with an error that names the actor and its logs;
+//! `iqrl local --resume` then finishes the run with new actors.
 
 mod distributed_support;
 
@@ -69,4 +70,39 @@ fn local_stops_when_every_train_actor_has_died() {
     assert!(run.join("checkpoints/latest").exists());
     let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap();
     assert!(log.contains("learner stopped"), "{log}");
+    assert!(printed.contains(&format!("iqrl local --resume {}", run.display())), "{printed}");
+
+    // A resumed learner refuses settings that would make it another run, naming the key.
+    let refused = Command::new(IQRL)
+        .args(["learner", "--listen", "127.0.0.1:0", "--resume"])
+        .arg(&run)
+        .args(["--set", "td3.lr=0.1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("`td3.lr` cannot change on --resume"),
+        "{err}"
+    );
+
+    // `iqrl local --resume` goes on from the checkpoint with a new actor to a larger budget.
+    let before = status(&run);
+    let (steps_before, updates_before) = (st(&before, "env_steps"), st(&before, "updates"));
+    let actor_log_before = std::fs::metadata(run.join("logs/actor-0.log")).unwrap().len();
+    let budget = steps_before + 1_000;
+    let resumed = Command::new(IQRL)
+        .args(["local", "--no-eval", "--progress-every", "5", "--resume"])
+        .arg(&run)
+        .args(["--env-steps", &budget.to_string()])
+        .output()
+        .unwrap();
+    let printed = String::from_utf8_lossy(&resumed.stdout);
+    assert!(resumed.status.success(), "{printed}\n{}", String::from_utf8_lossy(&resumed.stderr));
+    assert!(printed.contains("done:"), "{printed}");
+    let after = status(&run);
+    assert_eq!(after["done"], true, "{after}");
+    assert!(st(&after, "env_steps") >= budget, "{after}");
+    assert!(st(&after, "updates") > updates_before, "{after}");
+    // The first actor's log is kept; the new actor's lines follow it.
+    assert!(std::fs::metadata(run.join("logs/actor-0.log")).unwrap().len() > actor_log_before);
 }

@@ -20,7 +20,7 @@ use iqrl_common::TaskSpec;
 use iqrl_learner::service::backend::AgentBackend;
 use iqrl_learner::service::{self, Security, Settings};
 
-use super::ConfigFlags;
+use super::{ConfigFlags, RESUME_KEYS};
 
 /// Flags of this command.
 #[derive(Debug, Args)]
@@ -101,7 +101,44 @@ pub struct LearnerArgs {
     pub wandb: bool,
 }
 
+/// The `distributed.*` keys `--set` may change on `--resume` besides [`RESUME_KEYS`]: how
+/// often weights are published, how far actors may run ahead and the final-evaluation
+/// wait shape the service, not what the checkpoint learned.
+const LEARNER_RESUME_KEYS: &[&str] = &[
+    "distributed.publish_every_updates",
+    "distributed.tolerance_steps",
+    "distributed.wait_final_eval",
+];
+
 impl LearnerArgs {
+    /// The overrides the flags give, applied last: on `--resume`, the `--set` flags
+    /// (only [`RESUME_KEYS`] and [`LEARNER_RESUME_KEYS`]), then the `distributed.*` and
+    /// `--env-steps` flags; `--task` and `--config` are refused there, since the run keeps
+    /// its own config.toml.
+    fn overrides(&self) -> anyhow::Result<Vec<Override>> {
+        let mut flags = Vec::new();
+        if self.resume.is_some() {
+            if self.cfg.task.is_some() || self.cfg.config.is_some() {
+                anyhow::bail!("--resume takes the run's own config.toml; drop --task and --config");
+            }
+            let allowed = |k: &str| RESUME_KEYS.contains(&k) || LEARNER_RESUME_KEYS.contains(&k);
+            if let Some(o) = self.cfg.set.iter().find(|o| !allowed(&o.key)) {
+                anyhow::bail!(
+                    "`{}` cannot change on --resume: the checkpoint was trained with the run's \
+                     config.toml, and a continued run must be the same run; keys that may \
+                     change: {}, {}",
+                    o.key,
+                    RESUME_KEYS.join(", "),
+                    LEARNER_RESUME_KEYS.join(", ")
+                );
+            }
+            flags.extend(self.cfg.set.iter().cloned());
+        }
+        flags.extend(self.distributed_overrides());
+        flags.extend(self.env_steps.map(|n| integer_override("train.env_steps", n)));
+        Ok(flags)
+    }
+
     /// The `distributed.*` keys the flags set.
     fn distributed_overrides(&self) -> Vec<Override> {
         [
@@ -140,8 +177,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     }
     // Bound first, so that a taken port fails before anything else happens.
     let metrics = bind_metrics(a.metrics_listen.as_deref().copied())?;
-    let mut flags = a.distributed_overrides();
-    flags.extend(a.env_steps.map(|n| integer_override("train.env_steps", n)));
+    let flags = a.overrides()?;
     let (cfg, run, resumed) = match &a.resume {
         Some(dir) => {
             let run = RunDir::open(dir)?;

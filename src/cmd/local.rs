@@ -13,6 +13,10 @@
 //! --seeds`, updates batched over the seeds), each seed on its own port with its own
 //! `--actors` train actors and evaluator, and the run directory is a group directory
 //! holding `s<seed>/` (default `runs/<task>-local-seeds1-2-3-<time>/`).
+//!
+//! `--resume DIR` continues a run or group stopped before its budget (Ctrl-C, a
+//! crash, a machine gone): the learner resumes from its latest checkpoint and journal
+//! (`iqrl learner --resume`), and new actors and evaluators join it.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -70,6 +74,12 @@ pub struct LocalArgs {
     /// Run directory (default: runs/<task>-local-<YYYYmmdd-HHMMSS>, UTC).
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
+    /// Continue the run (or the group of seeds) in DIR from the learner's latest
+    /// checkpoint with new actors and evaluators, under the run's own config.toml
+    /// (`iqrl learner --resume`); `--env-steps` with a larger budget trains on, and
+    /// `--set` may change what `iqrl learner --resume` lets it change.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["task", "seed", "seeds", "run_dir", "config"])]
+    pub resume: Option<PathBuf>,
     /// A TOML file with any subset of the config's keys.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -93,66 +103,131 @@ struct Proc {
     child: Child,
 }
 
+/// What one `iqrl local` starts: the learner's command line and the run it serves.
+struct Plan {
+    run_dir: PathBuf,
+    /// The group's seeds (empty for a single-seed run).
+    seeds: Vec<u64>,
+    /// The env-step budget, for the progress lines (None: the config's, unknown here).
+    env_steps: Option<u64>,
+    /// `iqrl learner` flags besides `--listen`, `--addr-file` and `--wait-final-eval`.
+    learner_args: Vec<String>,
+}
+
+impl LocalArgs {
+    /// A new run: the task (or the quick default), its seeds and settings.
+    fn new_plan(&self) -> Plan {
+        let quick = self.task.is_none();
+        let task = self.task.clone().unwrap_or_else(|| DEFAULT_TASK.to_string());
+        let env_steps = self.env_steps.or(quick.then_some(DEFAULT_ENV_STEPS));
+        let run_dir = match &self.run_dir {
+            Some(d) => d.clone(),
+            None => {
+                let stamp = iqrl_common::rundir::utc_stamp(std::time::SystemTime::now());
+                let name = iqrl_common::rundir::dir_name(&task);
+                let seeds = if self.seeds.is_empty() {
+                    String::new()
+                } else {
+                    let s: Vec<String> = self.seeds.iter().map(u64::to_string).collect();
+                    format!("-seeds{}", s.join("-"))
+                };
+                PathBuf::from("runs").join(format!("{name}-local{seeds}-{stamp}"))
+            }
+        };
+        let mut args = vec!["--task".to_string(), task];
+        args.extend(["--run-dir".to_string(), run_dir.display().to_string()]);
+        if let Some(s) = self.seed {
+            args.extend(["--seed".to_string(), s.to_string()]);
+        }
+        if !self.seeds.is_empty() {
+            let s: Vec<String> = self.seeds.iter().map(u64::to_string).collect();
+            args.extend(["--seeds".to_string(), s.join(",")]);
+        }
+        if let Some(c) = &self.config {
+            args.extend(["--config".to_string(), c.display().to_string()]);
+        }
+        if let Some(n) = env_steps {
+            args.extend(["--env-steps".to_string(), n.to_string()]);
+        }
+        let quick_sets = DEFAULT_QUICK_SETS.iter().filter(|_| quick).map(|s| s.to_string());
+        for s in quick_sets.chain(self.set.iter().cloned()) {
+            args.extend(["--set".to_string(), s]);
+        }
+        Plan { run_dir, seeds: self.seeds.clone(), env_steps, learner_args: args }
+    }
+
+    /// A resumed run: the directory's seeds and budget; the learner checks the rest
+    /// (that a checkpoint is there, which `--set` keys may change).
+    fn resume_plan(&self, dir: &Path) -> anyhow::Result<Plan> {
+        let seed_dirs = iqrl_common::rundir::group_seed_dirs(dir);
+        let (seeds, config_dir) = if iqrl_common::rundir::is_group(dir) {
+            let seeds = seed_dirs
+                .iter()
+                .filter_map(|d| d.file_name()?.to_str()?.strip_prefix('s')?.parse().ok())
+                .collect();
+            (seeds, seed_dirs[0].clone())
+        } else {
+            (Vec::new(), dir.to_path_buf())
+        };
+        let run = iqrl_common::rundir::RunDir::open(&config_dir)
+            .with_context(|| format!("--resume {}: not a run directory", dir.display()))?;
+        let stored = run.read_config()?;
+        let mut args = vec!["--resume".to_string(), dir.display().to_string()];
+        if let Some(n) = self.env_steps {
+            args.extend(["--env-steps".to_string(), n.to_string()]);
+        }
+        for s in &self.set {
+            args.extend(["--set".to_string(), s.clone()]);
+        }
+        Ok(Plan {
+            run_dir: dir.to_path_buf(),
+            seeds,
+            env_steps: Some(self.env_steps.unwrap_or(stored.train.env_steps)),
+            learner_args: args,
+        })
+    }
+}
+
 /// Runs the command.
 pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     if a.wandb {
         crate::wandb::check()?;
     }
-    let quick = a.task.is_none();
-    let task = a.task.clone().unwrap_or_else(|| DEFAULT_TASK.to_string());
-    let mut sets: Vec<String> = Vec::new();
-    if quick {
-        sets.extend(DEFAULT_QUICK_SETS.iter().map(|s| s.to_string()));
-    }
-    sets.extend(a.set.iter().cloned());
-    let env_steps = a.env_steps.or(quick.then_some(DEFAULT_ENV_STEPS));
-    let run_dir = match &a.run_dir {
-        Some(d) => d.clone(),
-        None => {
-            let stamp = iqrl_common::rundir::utc_stamp(std::time::SystemTime::now());
-            let name = iqrl_common::rundir::dir_name(&task);
-            let seeds = if a.seeds.is_empty() {
-                String::new()
-            } else {
-                let s: Vec<String> = a.seeds.iter().map(u64::to_string).collect();
-                format!("-seeds{}", s.join("-"))
-            };
-            PathBuf::from("runs").join(format!("{name}-local{seeds}-{stamp}"))
-        }
+    let plan = match &a.resume {
+        Some(dir) => a.resume_plan(dir)?,
+        None => a.new_plan(),
     };
+    supervise(plan, &a)
+}
+
+/// Starts the learner of `plan`, then its actors and evaluators, prints progress, and
+/// stops them all in order.
+fn supervise(plan: Plan, a: &LocalArgs) -> anyhow::Result<()> {
+    let Plan { run_dir, seeds, env_steps, learner_args } = plan;
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let exe = std::env::current_exe().context("finding the iqrl binary")?;
     let addr_file = run_dir.join("learner.addr");
+    // A resumed run's file names the ports of the learner before; the new one writes its own.
+    match std::fs::remove_file(&addr_file) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(e).with_context(|| format!("removing {}", addr_file.display()));
+        }
+        _ => {}
+    }
 
     let mut learner_cmd = Command::new(&exe);
-    learner_cmd.args(["learner", "--task", &task, "--listen", "127.0.0.1:0"]);
-    learner_cmd.arg("--addr-file").arg(&addr_file).arg("--run-dir").arg(&run_dir);
+    learner_cmd.args(["learner", "--listen", "127.0.0.1:0"]).arg("--addr-file").arg(&addr_file);
     learner_cmd.args(["--wait-final-eval", if a.no_eval { "0" } else { "900" }]);
-    if let Some(n) = env_steps {
-        learner_cmd.args(["--env-steps", &n.to_string()]);
-    }
-    if let Some(s) = a.seed {
-        learner_cmd.args(["--seed", &s.to_string()]);
-    }
-    if !a.seeds.is_empty() {
-        let s: Vec<String> = a.seeds.iter().map(u64::to_string).collect();
-        learner_cmd.args(["--seeds", &s.join(",")]);
-    }
-    if let Some(c) = &a.config {
-        learner_cmd.arg("--config").arg(c);
-    }
+    learner_cmd.args(&learner_args);
     if let Some(m) = a.metrics_listen {
         learner_cmd.args(["--metrics-listen", &m.to_string()]);
-        match a.seeds.is_empty() {
+        match seeds.is_empty() {
             true => println!("learner metrics: http://{m}/metrics"),
             false => println!(
                 "learner metrics: http://{m}/metrics for the first seed, port + k for seed k"
             ),
         }
-    }
-    for s in &sets {
-        learner_cmd.args(["--set", s]);
     }
     if a.wandb {
         learner_cmd.arg("--wandb");
@@ -162,7 +237,7 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
     super::signals::watch(stop.clone()).context("installing SIGINT/SIGTERM")?;
     let mut procs = vec![spawn("learner", learner_cmd, &logs)?];
     let addrs = wait_for_addr(&addr_file, &mut procs[0], &stop)?;
-    let members = members(&a.seeds, &run_dir, &addrs)?;
+    let members = members(&seeds, &run_dir, &addrs)?;
     for m in &members {
         let url = format!("http://{}", m.addr);
         println!(
@@ -226,8 +301,8 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
             if actors_gone.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
                 let why = format!(
                     "every train actor exited before the run was done ({}); see their logs in \
-                     {}. Stopping the learner: it writes a checkpoint, and `iqrl learner \
-                     --resume {}` with new actors goes on",
+                     {}. Stopping the learner: it writes a checkpoint, and `iqrl local \
+                     --resume {}` goes on with new actors",
                     exits.join(", "),
                     logs.display(),
                     run_dir.display()
@@ -282,8 +357,16 @@ pub fn run(a: LocalArgs) -> anyhow::Result<()> {
 }
 
 fn spawn(name: &str, mut cmd: Command, logs: &Path) -> anyhow::Result<Proc> {
-    let err = std::fs::File::create(logs.join(format!("{name}.log")))?;
-    let out = std::fs::File::create(logs.join(format!("{name}.out")))?;
+    // Appended to: a resumed run keeps the logs of the processes before.
+    let open = |ext: &str| {
+        let path = logs.join(format!("{name}.{ext}"));
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))
+    };
+    let (err, out) = (open("log")?, open("out")?);
     cmd.stdin(Stdio::null()).stdout(out).stderr(err);
     // Children get their own process group so a terminal Ctrl-C reaches only this
     // process, which then stops them in order.

@@ -98,6 +98,20 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
     }
 }
 
+/// The keys `--set` may change on `--resume`: the budget, checkpoint cadence and
+/// retention, logging, and the CPU threads libtorch uses (a run moved to a machine
+/// with more cores learns the same way, though no longer bit for bit: sums over
+/// threads add in another order). Every other key would make the continued run a
+/// different run from the one its checkpoint belongs to.
+pub const RESUME_KEYS: &[&str] = &[
+    "train.env_steps",
+    "train.checkpoint_every_episodes",
+    "train.checkpoint_every_minutes",
+    "train.keep_checkpoints",
+    "system.log_every_updates",
+    "system.torch_threads",
+];
+
 /// The flags every command that builds a run configuration takes.
 #[derive(Debug, Clone, Args)]
 pub struct ConfigFlags {

@@ -15,21 +15,7 @@ use iqrl_common::env::{env_seeds, EVAL_ACTOR_ID};
 use iqrl_common::rundir::RunDir;
 use iqrl_learner::sync_trainer::SyncTrainer;
 
-use super::ConfigFlags;
-
-/// The keys `--set` may change on `--resume`: the budget, checkpoint cadence and
-/// retention, logging, and the CPU threads libtorch uses (a run moved to a machine
-/// with more cores learns the same way, though no longer bit for bit: sums over
-/// threads add in another order). Every other key would make the continued run a
-/// different run from the one its checkpoint belongs to.
-const RESUME_KEYS: &[&str] = &[
-    "train.env_steps",
-    "train.checkpoint_every_episodes",
-    "train.checkpoint_every_minutes",
-    "train.keep_checkpoints",
-    "system.log_every_updates",
-    "system.torch_threads",
-];
+use super::{ConfigFlags, RESUME_KEYS};
 
 /// Flags of this command.
 #[derive(Debug, Args)]

@@ -13,7 +13,7 @@ use iqrl_common::TaskSpec;
 use iqrl_learner::service::backend::{AgentBackend, SeedBackend, SeedEngine};
 use iqrl_learner::service::{self, GroupMember, Settings};
 
-use super::{bind_metrics, integer_override, security, with_resume_overrides, LearnerArgs};
+use super::{bind_metrics, security, with_resume_overrides, LearnerArgs};
 
 /// Runs `iqrl learner` for a group of seeds (new with `--seeds`, or `--resume`d).
 pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
@@ -32,8 +32,7 @@ pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
         let security = security(a, a.health_listen.map(|h| seed_addr(h, k)))?;
         per_seed_ports.push((metrics, security));
     }
-    let mut flags = a.distributed_overrides();
-    flags.extend(a.env_steps.map(|n| integer_override("train.env_steps", n)));
+    let flags = a.overrides()?;
     let (group, members) = match &a.resume {
         Some(group) => {
             let mut members = Vec::new();
