@@ -105,4 +105,8 @@ fn local_stops_when_every_train_actor_has_died() {
     assert!(st(&after, "updates") > updates_before, "{after}");
     // The first actor's log is kept; the new actor's lines follow it.
     assert!(std::fs::metadata(run.join("logs/actor-0.log")).unwrap().len() > actor_log_before);
+    // A complete run is not resumed without a larger budget.
+    let again = Command::new(IQRL).args(["local", "--resume"]).arg(&run).output().unwrap();
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(!again.status.success() && err.contains("is complete"), "{err}");
 }

@@ -161,7 +161,7 @@ impl LocalArgs {
     fn resume_plan(&self, dir: &Path) -> anyhow::Result<Plan> {
         let seed_dirs = iqrl_common::rundir::group_seed_dirs(dir);
         let (seeds, config_dir) = if iqrl_common::rundir::is_group(dir) {
-            let seeds = seed_dirs
+            let seeds: Vec<u64> = seed_dirs
                 .iter()
                 .filter_map(|d| d.file_name()?.to_str()?.strip_prefix('s')?.parse().ok())
                 .collect();
@@ -172,6 +172,20 @@ impl LocalArgs {
         let run = iqrl_common::rundir::RunDir::open(&config_dir)
             .with_context(|| format!("--resume {}: not a run directory", dir.display()))?;
         let stored = run.read_config()?;
+        // A run whose learner finished its budget has nothing to resume unless the budget
+        // grows (the learner would start, find the budget spent and wait for an evaluation).
+        let runs = if seeds.is_empty() { vec![dir.to_path_buf()] } else { seed_dirs };
+        let statuses: Vec<_> = runs.iter().map(|r| read_status(&r.join("status.json"))).collect();
+        let done = statuses.iter().all(|s| s["done"].as_bool() == Some(true));
+        let done_at = statuses.iter().filter_map(|s| s["state"]["env_steps"].as_u64()).max();
+        let done_at = done_at.unwrap_or(0);
+        if done && self.env_steps.is_none_or(|n| n <= done_at) {
+            anyhow::bail!(
+                "{} is complete ({done_at} env steps of its budget); pass --env-steps N with \
+                 a larger N to train on",
+                dir.display()
+            );
+        }
         let mut args = vec!["--resume".to_string(), dir.display().to_string()];
         if let Some(n) = self.env_steps {
             args.extend(["--env-steps".to_string(), n.to_string()]);
