@@ -163,6 +163,12 @@ pub fn is_group(dir: &Path) -> bool {
 /// The seeds' run directories `s<seed>/` of a group directory, in seed order (empty
 /// when `dir` holds none or cannot be read).
 pub fn group_seed_dirs(dir: &Path) -> Vec<PathBuf> {
+    group_seeds(dir).into_iter().map(|(_, p)| p).collect()
+}
+
+/// The seeds of a group directory with their run directories `s<seed>/`, in seed
+/// order (empty when `dir` holds none or cannot be read).
+pub fn group_seeds(dir: &Path) -> Vec<(u64, PathBuf)> {
     let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
     let mut dirs: Vec<(u64, PathBuf)> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -173,7 +179,7 @@ pub fn group_seed_dirs(dir: &Path) -> Vec<PathBuf> {
         })
         .collect();
     dirs.sort();
-    dirs.into_iter().map(|(_, p)| p).collect()
+    dirs
 }
 
 /// A task name as one path component: `gym:Hopper-v5` is `gym-Hopper-v5`,

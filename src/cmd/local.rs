@@ -159,22 +159,16 @@ impl LocalArgs {
     /// A resumed run: the directory's seeds and budget; the learner checks the rest
     /// (that a checkpoint is there, which `--set` keys may change).
     fn resume_plan(&self, dir: &Path) -> anyhow::Result<Plan> {
-        let seed_dirs = iqrl_common::rundir::group_seed_dirs(dir);
-        let (seeds, config_dir) = if iqrl_common::rundir::is_group(dir) {
-            let seeds: Vec<u64> = seed_dirs
-                .iter()
-                .filter_map(|d| d.file_name()?.to_str()?.strip_prefix('s')?.parse().ok())
-                .collect();
-            (seeds, seed_dirs[0].clone())
-        } else {
-            (Vec::new(), dir.to_path_buf())
+        use iqrl_common::rundir::{group_seeds, is_group, RunDir};
+        let (seeds, runs): (Vec<u64>, Vec<PathBuf>) = match is_group(dir) {
+            true => group_seeds(dir).into_iter().unzip(),
+            false => (Vec::new(), vec![dir.to_path_buf()]),
         };
-        let run = iqrl_common::rundir::RunDir::open(&config_dir)
-            .with_context(|| format!("--resume {}: not a run directory", dir.display()))?;
-        let stored = run.read_config()?;
+        let stored = RunDir::open(&runs[0])
+            .with_context(|| format!("--resume {}: not a run directory", dir.display()))?
+            .read_config()?;
         // A run whose learner finished its budget has nothing to resume unless the budget
         // grows (the learner would start, find the budget spent and wait for an evaluation).
-        let runs = if seeds.is_empty() { vec![dir.to_path_buf()] } else { seed_dirs };
         let statuses: Vec<_> = runs.iter().map(|r| read_status(&r.join("status.json"))).collect();
         let done = statuses.iter().all(|s| s["done"].as_bool() == Some(true));
         let done_at = statuses.iter().filter_map(|s| s["state"]["env_steps"].as_u64()).max();
