@@ -10,7 +10,9 @@
 //! checkpoint restores (networks, optimisers, both generators, replay, counters, the
 //! environments' generators), so any difference means something was not restored.
 //! `train.csv` must equal A's too, but for `wall_s`. Retention keeps two checkpoints,
-//! the replay only in the newest, and the planted temporaries are gone.
+//! the replay only in the newest, and the planted temporaries are gone. Run C is sent
+//! SIGINT instead: it checkpoints at that episode's end, exits cleanly, and resumed it
+//! writes A's `eval.csv` too.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -73,7 +75,7 @@ fn without_wall_time(csv: &Path) -> Vec<String> {
 }
 
 #[test]
-fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
+fn killed_or_stopped_and_resumed_runs_write_the_same_eval_csv_as_an_uninterrupted_one() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
     run_ok(&mut train_cmd(&a));
@@ -124,4 +126,24 @@ fn killed_and_resumed_run_writes_the_same_eval_csv_as_an_uninterrupted_one() {
     // A finished run has nothing left to do unless its budget grows.
     let err = run_err(resume_cmd(&b, &[]));
     assert!(err.contains("is complete"), "{err}");
+
+    // C: stopped by SIGINT once an evaluation row is past its latest checkpoint; it
+    // checkpoints at that episode's end, exits cleanly, and resumes to A's rows.
+    let c = tmp.path().join("c");
+    let mut child = train_cmd(&c).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let signalled_past = signal_past_a_checkpoint(&mut child, &c, libc::SIGINT);
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "a stopped run exits cleanly: {:?}\n{stdout}", out.status);
+    let step = latest_checkpoint_step(&c.join("checkpoints")).unwrap();
+    assert!(step > signalled_past && step < ENV_STEPS, "{signalled_past} < {step}\n{stdout}");
+    assert!(
+        stdout.contains(&format!("stopped at env_step {step}, checkpoint written")),
+        "{stdout}"
+    );
+    let rows = row_steps(&c.join("eval.csv"));
+    assert_eq!(rows.last(), Some(&step), "no evaluation after the stop's checkpoint: {rows:?}");
+    let out = run_ok(&mut resume_cmd(&c, &[]));
+    assert!(out.contains(&format!("RESUMED at env_step {step}")), "{out}");
+    assert_eq!(ea, std::fs::read_to_string(c.join("eval.csv")).unwrap(), "A vs the stopped C");
 }

@@ -5,7 +5,8 @@
 //! exactly the rows of a single-seed run with that seed (the same weights, environments
 //! and generators); its first logged updates (`train.csv`) equal the single-seed run's to
 //! float tolerance; the two seeds are different agents. `iqrl train --resume GROUP_DIR`
-//! continues every seed, and bad `--seeds` requests are refused by name.
+//! continues every seed, SIGTERM stops the group with every seed checkpointed at one
+//! episode end, and bad `--seeds` requests are refused by name.
 
 use std::path::Path;
 use std::process::Command;
@@ -112,6 +113,28 @@ fn each_seed_of_a_group_is_a_single_seed_run_directory_and_the_group_resumes() {
     for dir in [&s3, &s4] {
         let steps = row_steps(&dir.join("eval.csv"));
         assert_eq!(steps[steps.len() - 3..], [5000, 6000, 6000], "{}", dir.display());
+    }
+
+    // SIGTERM stops the group at an episode end with every seed checkpointed there, and
+    // the group resumes from it.
+    let mut resume = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    resume.args(["train", "--resume"]).arg(&group).args(["--env-steps", "9000"]);
+    let mut child = resume.stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let past = signal_past_a_checkpoint(&mut child, &s3, libc::SIGTERM);
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "a stopped group exits cleanly: {:?}\n{stdout}", out.status);
+    let at = latest_checkpoint_step(&s3.join("checkpoints")).unwrap();
+    assert!(at > past && at < 9000, "stopped at {at}, signalled past {past}");
+    assert_eq!(latest_checkpoint_step(&s4.join("checkpoints")), Some(at), "seed 4 checkpointed");
+    assert!(stdout.contains(&format!("stopped at env_step {at}, checkpoint written")), "{stdout}");
+    let mut resume = Command::new(env!("CARGO_BIN_EXE_iqrl"));
+    resume.args(["train", "--resume"]).arg(&group);
+    let out = run_ok(&mut resume);
+    assert!(out.contains(&format!("at env_step {at}")), "{out}");
+    for dir in [&s3, &s4] {
+        let steps = row_steps(&dir.join("eval.csv"));
+        assert_eq!(steps[steps.len() - 2..], [9000, 9000], "{}", dir.display());
     }
 }
 

@@ -207,7 +207,7 @@ pub fn run(a: LearnerArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let served = rt.block_on(async {
         // Caught from here on: the address file below tells supervisors they may signal.
-        let signals =
+        let mut signals =
             super::signals::StopSignals::install().context("installing SIGINT/SIGTERM")?;
         let stop = async {
             let name = signals.recv().await;

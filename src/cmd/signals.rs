@@ -26,8 +26,8 @@ impl StopSignals {
         })
     }
 
-    /// Resolves on the first SIGINT or SIGTERM, with its name.
-    pub async fn recv(mut self) -> &'static str {
+    /// Resolves on the next SIGINT or SIGTERM, with its name.
+    pub async fn recv(&mut self) -> &'static str {
         tokio::select! {
             _ = self.interrupt.recv() => "SIGINT",
             _ = self.terminate.recv() => "SIGTERM",
@@ -40,13 +40,26 @@ impl StopSignals {
 /// step environments on their own thread (`actor`, `local`).
 #[cfg(feature = "python")]
 pub fn watch(stop: Arc<AtomicBool>) -> std::io::Result<()> {
+    watch_signals(stop, false)
+}
+
+/// [`watch`], and a second SIGINT or SIGTERM ends the process at once (exit status 128
+/// plus the signal's number), for `train`, whose graceful stop waits for an episode end
+/// that may be minutes away: Ctrl-C twice does not wait.
+#[cfg(feature = "python")]
+pub fn watch_twice(stop: Arc<AtomicBool>) -> std::io::Result<()> {
+    watch_signals(stop, true)
+}
+
+#[cfg(feature = "python")]
+fn watch_signals(stop: Arc<AtomicBool>, exit_on_second: bool) -> std::io::Result<()> {
     let (ready, installed) = std::sync::mpsc::channel();
     std::thread::Builder::new().name("stop-signals".into()).spawn(move || {
         let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
             Ok(rt) => rt,
             Err(e) => return ready.send(Err(e)).unwrap_or(()),
         };
-        let signals = match rt.block_on(async { StopSignals::install() }) {
+        let mut signals = match rt.block_on(async { StopSignals::install() }) {
             Ok(s) => s,
             Err(e) => return ready.send(Err(e)).unwrap_or(()),
         };
@@ -54,6 +67,16 @@ pub fn watch(stop: Arc<AtomicBool>) -> std::io::Result<()> {
         let name = rt.block_on(signals.recv());
         tracing::info!(signal = name, "stopping");
         stop.store(true, Ordering::SeqCst);
+        if exit_on_second {
+            let name = rt.block_on(signals.recv());
+            let code = if name == "SIGINT" { 128 + libc::SIGINT } else { 128 + libc::SIGTERM };
+            tracing::warn!(
+                signal = name,
+                "a second stop signal: exiting now, without a checkpoint"
+            );
+            eprintln!("{name} again: exiting now; the latest checkpoint is the one before");
+            std::process::exit(code);
+        }
     })?;
     installed.recv().map_err(|_| std::io::Error::other("the signal thread ended early"))?
 }

@@ -3,9 +3,13 @@
 //! environments (actor 0 of the run's seeds) and one evaluation environment per
 //! `train.eval_episodes`. `--resume RUN_DIR`
 //! continues an interrupted run from its latest checkpoint, with the config stored there.
-//! `--seeds 1,2,3` trains several seeds in one process (`seeds`).
+//! `--seeds 1,2,3` trains several seeds in one process (`seeds`). SIGINT or SIGTERM stops
+//! the run at the next episode end after a checkpoint (a second one exits at once).
 
 mod seeds;
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 
 use anyhow::{bail, Context};
 use clap::Args;
@@ -93,6 +97,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     };
     crate::logfile::attach(&run.log_path("train"))?;
     println!("RUN_DIR {}", run.root().display());
+    let stop = watch_stop_signals()?;
     let (env, eval_env) = envs(&cfg)?;
     let mut trainer = match a.resume {
         Some(_) => {
@@ -112,8 +117,13 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         }
         None => SyncTrainer::new(cfg, run, env, eval_env)?,
     };
+    trainer.stop_on(stop);
     let wandb = a.wandb.then(|| crate::wandb::Sidecar::start(trainer.run_dir())).transpose()?;
     let evals = crate::wandb::finish(wandb, trainer.run().map_err(anyhow::Error::from))?;
+    if trainer.stopped() {
+        print_stopped(trainer.env_step(), trainer.run_dir().root());
+        return Ok(());
+    }
     if let Some(last) = evals.last() {
         println!(
             "final eval: env_step {} return {:.1} +- {:.1}",
@@ -122,6 +132,22 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     }
     println!("RUN_DIR {}", trainer.run_dir().root().display());
     Ok(())
+}
+
+/// The flag SIGINT and SIGTERM set: the run stops at the next episode end, after a
+/// checkpoint; a second signal exits at once.
+fn watch_stop_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    super::signals::watch_twice(stop.clone()).context("installing SIGINT/SIGTERM")?;
+    Ok(stop)
+}
+
+fn print_stopped(env_step: u64, dir: &std::path::Path) {
+    println!(
+        "stopped at env_step {env_step}, checkpoint written; continue with `iqrl train \
+         --resume {}`",
+        dir.display()
+    );
 }
 
 /// The training environments of a run (actor 0 of its seed) and its evaluation ones.

@@ -97,16 +97,22 @@ pub fn latest_checkpoint_step(ckpts: &Path) -> Option<u64> {
 /// it), then SIGKILLs `child`; returns that checkpoint's env step. Fails if the run ends
 /// first or writes no such checkpoint in 10 minutes.
 pub fn kill_past_a_checkpoint(child: &mut Child, run: &Path) -> u64 {
+    signal_past_a_checkpoint(child, run, libc::SIGKILL)
+}
+
+/// [`kill_past_a_checkpoint`] with `signal` (a `libc::SIG*`) instead of SIGKILL.
+pub fn signal_past_a_checkpoint(child: &mut Child, run: &Path, signal: i32) -> u64 {
     let deadline = Instant::now() + Duration::from_secs(600);
     loop {
         if let Some(step) = latest_checkpoint_step(&run.join("checkpoints")) {
             if row_steps(&run.join("eval.csv")).iter().any(|&s| s > step) {
-                child.kill().unwrap();
+                // SAFETY: kill(2) on the pid of a child the test started and has not reaped.
+                assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0, "kill({signal})");
                 return step;
             }
         }
         let what = run.display();
-        assert!(child.try_wait().unwrap().is_none(), "{what} ended before it could be killed");
+        assert!(child.try_wait().unwrap().is_none(), "{what} ended before it was signalled");
         assert!(Instant::now() < deadline, "{what} wrote no checkpoint in 10 minutes");
         std::thread::sleep(Duration::from_millis(5));
     }

@@ -18,8 +18,11 @@
 //!    `train.checkpoint_every_minutes` after the last one: a checkpoint, replay included.
 //!
 //! After the last episode: a final evaluation (unless step 2 just did one) and a
-//! checkpoint. On CPU the same seed gives the same `eval.csv`, and so does a run
-//! interrupted and continued from its latest checkpoint ([`SyncTrainer::resume`]).
+//! checkpoint. A stop asked for from outside ([`SyncTrainer::stop_on`]: the binary sets it
+//! on SIGINT or SIGTERM) ends the run at the next episode end instead, after a checkpoint
+//! there, so that `--resume` goes on exactly as if nothing had stopped it. On CPU the
+//! same seed gives the same `eval.csv`, and so does a run interrupted and continued from
+//! its latest checkpoint ([`SyncTrainer::resume`]).
 //!
 //! The trainer is generic over [`BatchEnv`]: the binary hands it dm_control, Gymnasium or
 //! custom environments (`iqrl_actor::env::VecEnv`), K training environments of actor 0
@@ -31,6 +34,8 @@ mod seeds;
 
 pub use seeds::SeedGroup;
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
@@ -90,6 +95,10 @@ pub struct SyncTrainer<E: BatchEnv> {
     /// libtorch's generators as this trainer's agent left them when it was built or
     /// restored: where a [`SeedGroup`] starts this seed's own generator.
     torch_rng: seeds::TorchRng,
+    /// Set from outside to end the run at the next episode end ([`SyncTrainer::stop_on`]).
+    stop: Option<Arc<AtomicBool>>,
+    /// The run ended at a stop, before its budget.
+    stopped: bool,
 }
 
 impl<E: BatchEnv> SyncTrainer<E> {
@@ -139,7 +148,24 @@ impl<E: BatchEnv> SyncTrainer<E> {
             started: Instant::now(),
             progress,
             torch_rng,
+            stop: None,
+            stopped: false,
         })
+    }
+
+    /// Ends [`SyncTrainer::run`] at the first episode end after `stop` is set, with a
+    /// checkpoint there (the run is then resumable to the same rows as an uninterrupted one).
+    pub fn stop_on(&mut self, stop: Arc<AtomicBool>) {
+        self.stop = Some(stop);
+    }
+
+    /// Whether the last [`SyncTrainer::run`] ended at a stop, before `train.env_steps`.
+    pub fn stopped(&self) -> bool {
+        self.stopped
+    }
+
+    fn stop_asked(&self) -> bool {
+        self.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst))
     }
 
     /// The run directory.
@@ -167,7 +193,8 @@ impl<E: BatchEnv> SyncTrainer<E> {
         &self.evals
     }
 
-    /// Trains until `train.env_steps`; returns every evaluation.
+    /// Trains until `train.env_steps`, or until a stop ([`SyncTrainer::stop_on`]);
+    /// returns every evaluation.
     pub fn run(&mut self) -> Result<Vec<EvalRow>> {
         let t = self.cfg.train.clone();
         while self.env_step < t.env_steps {
@@ -196,8 +223,21 @@ impl<E: BatchEnv> SyncTrainer<E> {
                 }
             }
             self.progress.update(self.env_step, self.agent.updates());
-            if self.cadence.due(self.episode, Instant::now()) {
+            let due = self.cadence.due(self.episode, Instant::now());
+            let stop = self.stop_asked() && self.env_step < t.env_steps;
+            if due || stop {
                 self.checkpoint()?;
+            }
+            if stop {
+                self.stopped = true;
+                self.progress.finish();
+                tracing::info!(
+                    env_step = self.env_step,
+                    episode = self.episode,
+                    updates = self.agent.updates(),
+                    "stopped at an episode end, after a checkpoint"
+                );
+                return Ok(self.evals.clone());
             }
         }
         if !self.evaluated_last {

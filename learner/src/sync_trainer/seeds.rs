@@ -22,8 +22,11 @@
 //! logs and checkpoints no more (its latest checkpoint is its last finite state) and
 //! the other seeds go on. Checkpoints of all seeds are written together, so a group
 //! resumes from one moment: [`SyncTrainer::resume`] of every seed, then
-//! [`SeedGroup::new`].
+//! [`SeedGroup::new`]. A stop ([`SeedGroup::stop_on`]) ends the group at the next
+//! episode end, after a checkpoint of every seed still training.
 
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Instant;
 
 use tch::Device;
@@ -129,7 +132,19 @@ impl<E: BatchEnv> SeedGroup<E> {
         !self.diverged[k] && t.env_step < t.cfg.train.env_steps
     }
 
-    /// Trains every seed until `train.env_steps`; returns each seed's evaluations.
+    /// Ends [`SeedGroup::run`] at the first episode end after `stop` is set, with a
+    /// checkpoint of every seed still training there.
+    pub fn stop_on(&mut self, stop: Arc<AtomicBool>) {
+        self.trainers[0].stop_on(stop);
+    }
+
+    /// Whether the last [`SeedGroup::run`] ended at a stop, before the budget.
+    pub fn stopped(&self) -> bool {
+        self.trainers.iter().any(|t| t.stopped)
+    }
+
+    /// Trains every seed until `train.env_steps`, or until a stop
+    /// ([`SeedGroup::stop_on`]); returns each seed's evaluations.
     pub fn run(&mut self) -> Result<Vec<Vec<EvalRow>>> {
         let t = self.trainers[0].cfg.train.clone();
         let s = self.trainers.len();
@@ -153,12 +168,25 @@ impl<E: BatchEnv> SeedGroup<E> {
             self.update(&active, n)?;
             let first = &self.trainers[active[0]];
             first.progress.update(first.env_step, first.agent.updates());
-            if self.trainers[active[0]].cadence.due(first.episode, Instant::now()) {
+            let due = first.cadence.due(first.episode, Instant::now());
+            let stop = first.stop_asked() && (0..s).any(|k| self.active(k));
+            if due || stop {
                 for &k in &active {
                     if !self.diverged[k] {
                         self.with_rng(k, |tr| tr.checkpoint())?;
                     }
                 }
+            }
+            if stop {
+                for &k in &active {
+                    self.trainers[k].stopped = true;
+                }
+                self.trainers[0].progress.finish();
+                tracing::info!(
+                    env_step = self.trainers[active[0]].env_step,
+                    "stopped at an episode end, after a checkpoint of every seed"
+                );
+                return Ok(self.trainers.iter().map(|t| t.evals.clone()).collect());
             }
         }
         let mut all = Vec::with_capacity(s);

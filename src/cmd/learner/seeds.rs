@@ -71,7 +71,7 @@ pub fn run(a: &LearnerArgs) -> anyhow::Result<()> {
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let outcomes = rt.block_on(async {
-        let signals =
+        let mut signals =
             super::super::signals::StopSignals::install().context("installing SIGINT/SIGTERM")?;
         let stop = async {
             let name = signals.recv().await;

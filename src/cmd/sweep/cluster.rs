@@ -12,19 +12,19 @@ use anyhow::{bail, Context};
 use super::local::command;
 use super::plan::{Planned, Spec};
 
-/// Brings one run forward in this process's place: its `iqrl train` runs with this
-/// process's output, and its exit status is this command's.
+/// Brings one run forward in this process's place: its `iqrl train` replaces this
+/// process (exec), so the scheduler's SIGTERM (Slurm's time-limit warning, a pod's
+/// termination) reaches the trainer, which checkpoints at the next episode end and stops,
+/// and the trainer's exit status is this command's.
 pub fn run_one(spec: &Spec, root: &Path, run: &Planned) -> anyhow::Result<()> {
+    use std::os::unix::process::CommandExt;
     let exe = std::env::current_exe().context("cannot find the iqrl binary")?;
     let Some(mut cmd) = command(&exe, spec, root, run, None)? else {
         println!("sweep: {} is complete", run.name);
         return Ok(());
     };
-    let status = cmd.status().with_context(|| format!("cannot start {}", exe.display()))?;
-    if !status.success() {
-        bail!("{} ended with {status}", run.name);
-    }
-    Ok(())
+    let err = cmd.exec();
+    bail!("cannot start {} for {}: {err}", exe.display(), run.name)
 }
 
 /// The job script of a sweep's Slurm array: one run per element, requeued (and so
@@ -42,11 +42,17 @@ set -uo pipefail
 export NO_COLOR=1
 "{exe}" sweep --dir "{root}" --run-index "$SLURM_ARRAY_TASK_ID" &
 pid=$!
-# Near the time limit: stop the run (it resumes from its latest checkpoint) and requeue.
-trap 'kill -TERM "$pid"; scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"' USR1
+# Near the time limit: stop the run (it checkpoints at its next episode end), and requeue
+# once it has stopped (a requeue at once would kill it before that checkpoint); the
+# requeued element resumes from the checkpoint.
+requeue=0
+trap 'requeue=1; kill -TERM "$pid"' USR1
 wait "$pid"; rc=$?
 # A trap interrupts the first wait; wait again for the run's own status.
-kill -0 "$pid" 2>/dev/null && {{ wait "$pid"; rc=$?; }}
+while kill -0 "$pid" 2>/dev/null; do wait "$pid"; rc=$?; done
+if [[ $requeue == 1 ]]; then
+  scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"
+fi
 exit "$rc"
 "#,
         root = root.display(),

@@ -86,12 +86,18 @@ fn train(
             .collect::<anyhow::Result<Vec<_>>>()?,
         false => Vec::new(),
     };
+    let stop = super::watch_stop_signals()?;
     let mut g = SeedGroup::new(trainers)?;
+    g.stop_on(stop);
     let evals = g.run().map_err(anyhow::Error::from);
     for s in sidecars {
         s.finish(evals.is_ok());
     }
     let evals = evals?;
+    if g.stopped() {
+        super::print_stopped(g.trainers()[0].env_step(), group);
+        return Ok(());
+    }
     for (k, (t, rows)) in g.trainers().iter().zip(&evals).enumerate() {
         let seed = t.config().train.seed;
         match rows.last() {
