@@ -1,7 +1,8 @@
 //! `iqrl sweep` on this machine, through the real binary: 2 tasks x 2 settings x 2
 //! seeds of tiny real dm_control runs, 2 at a time. Then the same command again
 //! (nothing reruns), a larger budget with the sweep killed part way (its runs resume
-//! from their checkpoints, no row twice), `iqrl report` and `iqrl plot` of the sweep
+//! from their checkpoints, no row twice), another stopped by Ctrl-C (its runs stop at an
+//! episode end after a checkpoint), `iqrl report` and `iqrl plot` of the sweep
 //! directory, and the refusals (a changed spec, a bad key before anything starts).
 
 use std::os::unix::process::CommandExt;
@@ -120,6 +121,36 @@ fn a_sweep_runs_every_run_skips_finished_ones_resumes_killed_ones_and_reports() 
         lines.sort_unstable();
         lines.dedup();
         assert_eq!(lines.len(), n, "{}: a row twice:\n{text}", r.display());
+    }
+
+    // Ctrl-C (SIGINT to the sweep alone, as a terminal sends it: the runs have process
+    // groups of their own) once a run has gone past 3000: no run starts, the running
+    // ones stop at an episode end after a checkpoint (no row past it), the sweep exits
+    // cleanly, and running it again completes every run.
+    let mut child =
+        sweep(&root, 4000).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(900);
+    while !runs.iter().any(|r| row_steps(&r.join("eval.csv")).last() > Some(&3000)) {
+        assert!(child.try_wait().unwrap().is_none(), "the sweep ended before the signal");
+        assert!(Instant::now() < deadline, "no run moved past 3000 env steps in 15 minutes");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let out = child.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && text.contains("sweep: stopped,"), "{:?}\n{text}", out.status);
+    let mut short = 0;
+    for r in &runs {
+        let steps = row_steps(&r.join("eval.csv"));
+        let ckpt = latest_checkpoint_step(&r.join("checkpoints")).unwrap();
+        assert!(steps.iter().all(|&s| s <= ckpt), "{}: rows past {ckpt}: {steps:?}", r.display());
+        short += usize::from(ckpt < 4000);
+    }
+    assert!(short > 0, "every run finished before the signal:\n{text}");
+    let (ok, text) = output(sweep(&root, 4000));
+    assert!(ok, "the continued sweep:\n{text}");
+    for r in &runs {
+        assert_eq!(row_steps(&r.join("eval.csv")).last(), Some(&4000), "{}", r.display());
     }
 
     // The table and the figure of the sweep directory.

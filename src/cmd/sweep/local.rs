@@ -4,11 +4,15 @@
 //!
 //! A run that exits with an error is reported with its log file and the others go on;
 //! the sweep then ends with an error that lists them. Running the sweep again continues
-//! them (`iqrl train --resume`), as it does runs stopped by Ctrl-C or a crash.
+//! them (`iqrl train --resume`), as it does runs stopped by Ctrl-C or a crash. Ctrl-C
+//! (or SIGTERM) starts no more runs and stops the running ones at their next episode end,
+//! each after a checkpoint; a second one kills them.
 
 use std::fs::OpenOptions;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -46,8 +50,16 @@ pub fn run_all(
     let start = Instant::now();
     let steps_at_start: u64 = queue.iter().map(|r| r.env_step().min(spec.env_steps)).sum();
     let mut last_line = Instant::now();
+    let signals = Arc::new(AtomicUsize::new(0));
+    crate::cmd::signals::watch_count(signals.clone()).context("installing SIGINT/SIGTERM")?;
+    let mut forwarded = 0;
     loop {
-        while running.len() < opt.parallel {
+        let signalled = signals.load(Ordering::SeqCst);
+        if signalled > forwarded {
+            forwarded = signalled;
+            forward_stop(&running, signalled);
+        }
+        while signalled == 0 && running.len() < opt.parallel {
             let Some(run) = queue.pop_front() else { break };
             match start_run(&exe, spec, root, &run, opt) {
                 Ok(Some(child)) => running.push(Running { run, child }),
@@ -68,7 +80,9 @@ pub fn run_all(
                 None => i += 1,
                 Some(status) => {
                     let r = running.swap_remove(i);
-                    if status.success() {
+                    if forwarded > 0 {
+                        println!("sweep: {} stopped ({status})", r.run.name);
+                    } else if status.success() {
                         done += 1;
                         println!("sweep: {} finished", r.run.name);
                     } else {
@@ -99,6 +113,13 @@ pub fn run_all(
             );
         }
     }
+    if forwarded > 0 {
+        println!(
+            "sweep: stopped, {done}/{total} runs complete; run the same `iqrl sweep` again to \
+             continue the others from their checkpoints"
+        );
+        return Ok(());
+    }
     println!("sweep: {done}/{total} runs complete in {:.0} s", start.elapsed().as_secs_f64());
     if !failed.is_empty() {
         let names: Vec<&str> = failed.iter().map(|r| r.name.as_str()).collect();
@@ -111,6 +132,24 @@ pub fn run_all(
         );
     }
     Ok(())
+}
+
+/// Passes the sweep's `n`-th stop signal on to its runs: the first as SIGTERM (each run
+/// checkpoints at its next episode end and exits), a later one as SIGKILL.
+fn forward_stop(running: &[Running], n: usize) {
+    let (signal, what) = match n {
+        1 => {
+            (libc::SIGTERM, "every run checkpoints at its next episode end; again to kill them now")
+        }
+        _ => (libc::SIGKILL, "killing the runs; each resumes from its latest checkpoint"),
+    };
+    println!("sweep: stopping: {what}");
+    for r in running {
+        // SAFETY: kill(2) on the pid of a child this process started and has not reaped.
+        unsafe {
+            libc::kill(r.child.id() as i32, signal);
+        }
+    }
 }
 
 /// Starts the process of one run, or `None` when it is already complete.
@@ -132,6 +171,20 @@ fn start_run(
         .open(&run.log)
         .with_context(|| format!("cannot open {}", run.log.display()))?;
     cmd.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+    // Its own process group, so that a terminal's Ctrl-C reaches only the sweep, which
+    // passes one stop on (a run signalled twice would exit without its checkpoint); and
+    // killed with the sweep, so that a killed sweep leaves no run writing behind it.
+    use std::os::unix::process::CommandExt;
+    cmd.process_group(0);
+    // SAFETY: prctl(2) is async-signal-safe, and the closure touches nothing else.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
     Ok(Some(cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))?))
 }
 
