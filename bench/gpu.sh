@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark, for a machine with a GPU, PyTorch 2.11 under `python3` and no Rust:
 # runs the learner-only `iqrl` (built without the embedded Python by
-# scripts/build-learner-binary; scripts/build-gpu-binary puts it into .device/ on an
+# scripts/build-learner-binary; scripts/build-gpu-binary puts it into gpu-bundle/ on an
 # x86-64 build machine) against that PyTorch's libtorch. For walker-walk
 # and dog-run sizes at the paper configuration it prints updates/s of our update (eager;
 # as CUDA graphs; as CUDA graphs that also capture sampling from a device copy of the
@@ -11,32 +11,33 @@
 # walker-walk env steps at UTD 1 would take (500k updates at action repeat 2). Each mode
 # times ours in fp32 and in bf16 (`system.precision`) and the peer in float32 and under
 # torch.autocast in bf16, all in the same rounds.
-# Also runs the CUDA tests' binaries when they are present (.device/agent_update,
-# .device/device_replay), the ignored CUDA tests included. Expected to take about 4
+# Also runs the CUDA tests' binaries when they are present (gpu-bundle/agent_update,
+# gpu-bundle/device_replay), the ignored CUDA tests included. Expected to take about 4
 # minutes on an H100 (not yet measured).
-# Usage: bash bench/gpu.sh [PATH_TO_IQRL]     (default .device/iqrl)
-# When $OUT names a folder, the whole output is also kept in $OUT/gpu.log and each test
-# binary's full output in $OUT/<test>.log.
+# Usage: bash bench/gpu.sh [PATH_TO_IQRL]     (default gpu-bundle/iqrl)
+# When $IQRL_GPU_LOG_DIR names a folder, the whole output is also kept in
+# $IQRL_GPU_LOG_DIR/gpu.log and each test binary's full output in
+# $IQRL_GPU_LOG_DIR/<test>.log.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.." || exit 1
-if [[ -n ${OUT:-} && -d $OUT && -z ${IQRL_GPU_TEED:-} ]]; then
+if [[ -n ${IQRL_GPU_LOG_DIR:-} && -d $IQRL_GPU_LOG_DIR && -z ${IQRL_GPU_TEED:-} ]]; then
   # Re-run through a pipe (not a process substitution) so that tee has written
   # everything before this script exits.
-  IQRL_GPU_TEED=1 bash "${BASH_SOURCE[0]}" "$@" 2>&1 | tee "$OUT/gpu.log"
+  IQRL_GPU_TEED=1 bash "${BASH_SOURCE[0]}" "$@" 2>&1 | tee "$IQRL_GPU_LOG_DIR/gpu.log"
   exit "${PIPESTATUS[0]}"
 fi
-bin="${1:-.device/iqrl}"
+bin="${1:-gpu-bundle/iqrl}"
 torch_lib="$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')"
 export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 python3 -c 'import torch; print("torch", torch.__version__, "cuda", torch.version.cuda)'
 date -u +"date %Y-%m-%dT%H:%M:%SZ"
 for test in agent_update device_replay; do
-  if [[ -x .device/$test ]]; then
+  if [[ -x gpu-bundle/$test ]]; then
     echo "== CUDA tests (learner/tests/$test.rs)"
-    out="$(timeout 60 ".device/$test" --include-ignored --test-threads 1 2>&1)"
+    out="$(timeout 60 "gpu-bundle/$test" --include-ignored --test-threads 1 2>&1)"
     rc=$?
-    if [[ -n ${OUT:-} && -d $OUT ]]; then echo "$out" >"$OUT/$test.log"; fi
+    if [[ -n ${IQRL_GPU_LOG_DIR:-} && -d $IQRL_GPU_LOG_DIR ]]; then echo "$out" >"$IQRL_GPU_LOG_DIR/$test.log"; fi
     echo "$out" | grep -E '^test |test result|panicked|skipped|error|failed' | tail -30
     echo "(exit status $rc)"
   fi
@@ -59,7 +60,7 @@ for task in walker-walk dog-run; do
     fi
   done
 done
-# Several seeds in one learner (issue target on a GPU: 3x four single-seed processes):
+# Several seeds in one learner (target on a GPU: 3x four single-seed processes):
 # 4 and 16 seeds batched against one seed alone and as many single-seed processes.
 for seeds in 4 16; do
   echo "== walker-walk, $seeds seeds in one batched update (iqrl bench seeds)"

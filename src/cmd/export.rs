@@ -40,8 +40,9 @@ pub struct ExportArgs {
     /// Output file (`.safetensors`).
     #[arg(long)]
     out: PathBuf,
-    /// Which checkpoint (its env step); the latest when not given.
-    #[arg(long, value_name = "ENV_STEP")]
+    /// Which checkpoint (the N of checkpoints/ckpt-N, its update count); the latest when
+    /// not given.
+    #[arg(long, value_name = "N")]
     checkpoint: Option<u64>,
     /// Refuse the run unless it is of this task.
     #[arg(long)]

@@ -1,8 +1,8 @@
 //! Subcommands of `iqrl`, one module each. Those that step dm_control (`train`, `actor`,
 //! `local`, `eval`, `bench env`) exist only with the `python` feature (the default); the
 //! learner-only build (`--no-default-features`, `scripts/build-learner-binary`) leaves
-//! them out and runs `learner`, `export`, `bench learner|ingest`, `config`, `tasks` and
-//! `plot` without libpython.
+//! them out and runs `learner`, `export`, `bench learner|ingest|seeds`, `config`, `tasks`,
+//! `plot` and `report` without libpython.
 
 #[cfg(feature = "python")]
 mod actor;

@@ -1,7 +1,6 @@
 //! Several seeds in one learner: `S` independent iQRL agents whose parameters are
 //! stacked on a leading seed dimension, so that each layer of the update is one batched
-//! product for all seeds instead of `S` small ones (issue: "Several seeds in one
-//! learner").
+//! product for all seeds instead of `S` small ones.
 //!
 //! The seeds stay independent: each has its own weights, optimiser moments, targets,
 //! replay and sampling generator, and the losses of the seeds are summed before each
