@@ -20,24 +20,27 @@
 # $IQRL_GPU_LOG_DIR/<test>.log.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.." || exit 1
-if [[ -n ${IQRL_GPU_LOG_DIR:-} && -d $IQRL_GPU_LOG_DIR && -z ${IQRL_GPU_TEED:-} ]]; then
+bundle=gpu-bundle
+log_dir="${IQRL_GPU_LOG_DIR:-}"
+[[ -n $log_dir && -d $log_dir ]] || log_dir=""
+if [[ -n $log_dir && -z ${IQRL_GPU_TEED:-} ]]; then
   # Re-run through a pipe (not a process substitution) so that tee has written
   # everything before this script exits.
-  IQRL_GPU_TEED=1 bash "${BASH_SOURCE[0]}" "$@" 2>&1 | tee "$IQRL_GPU_LOG_DIR/gpu.log"
+  IQRL_GPU_TEED=1 bash "${BASH_SOURCE[0]}" "$@" 2>&1 | tee "$log_dir/gpu.log"
   exit "${PIPESTATUS[0]}"
 fi
-bin="${1:-gpu-bundle/iqrl}"
+bin="${1:-$bundle/iqrl}"
 torch_lib="$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')"
 export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 python3 -c 'import torch; print("torch", torch.__version__, "cuda", torch.version.cuda)'
 date -u +"date %Y-%m-%dT%H:%M:%SZ"
 for test in agent_update device_replay; do
-  if [[ -x gpu-bundle/$test ]]; then
+  if [[ -x $bundle/$test ]]; then
     echo "== CUDA tests (learner/tests/$test.rs)"
-    out="$(timeout 60 "gpu-bundle/$test" --include-ignored --test-threads 1 2>&1)"
+    out="$(timeout 60 "$bundle/$test" --include-ignored --test-threads 1 2>&1)"
     rc=$?
-    if [[ -n ${IQRL_GPU_LOG_DIR:-} && -d $IQRL_GPU_LOG_DIR ]]; then echo "$out" >"$IQRL_GPU_LOG_DIR/$test.log"; fi
+    if [[ -n $log_dir ]]; then echo "$out" >"$log_dir/$test.log"; fi
     echo "$out" | grep -E '^test |test result|panicked|skipped|error|failed' | tail -30
     echo "(exit status $rc)"
   fi
