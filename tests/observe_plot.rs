@@ -1,5 +1,6 @@
 //! `iqrl plot` on two run directories (written by `RunDir` and `RunLogger`, the
-//! trainer's own writers) draws PNG and SVG figures of the size asked for.
+//! trainer's own writers) draws PNG and SVG figures of the size asked for, and `iqrl
+//! report --curves` records their curves in a CSV that `report` and `plot` read back.
 
 use std::path::Path;
 use std::process::Command;
@@ -106,4 +107,73 @@ fn plot_of_a_directory_that_is_not_a_run_says_so() {
     let dir = tmp.path().display().to_string();
     assert!(err.contains(&format!("{dir} holds no run directory")), "{err}");
     assert!(err.contains("config.toml"), "what a run directory holds: {err}");
+}
+
+/// The cells of a `iqrl report` table row (all columns after the variant's label).
+fn cells(table: &str, task: &str) -> Vec<String> {
+    let row = table
+        .lines()
+        .find(|l| l.starts_with(&format!("| {task} |")) && !l.contains("(reference)"))
+        .unwrap_or_else(|| panic!("no row of {task}:\n{table}"));
+    row.split('|').map(|c| c.trim().to_string()).skip(3).collect()
+}
+
+fn iqrl(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_iqrl")).args(args).output().unwrap();
+    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    (out.status.success(), text(&out.stdout), text(&out.stderr))
+}
+
+#[test]
+fn recorded_curves_report_and_plot_as_their_run_directories_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (fake_run(tmp.path(), 1), fake_run(tmp.path(), 2));
+    let curves = tmp.path().join("curves.csv");
+    let at = ["--at".as_ref(), "4000,11000,20000".as_ref()];
+    let (ok, from_dirs, err) = iqrl(
+        &[
+            &["report".as_ref(), a.root().as_os_str(), b.root().as_os_str()][..],
+            &at,
+            &["--curves".as_ref(), curves.as_os_str()],
+            &["--method".as_ref(), "ours test".as_ref(), "--note".as_ref(), "made here".as_ref()],
+        ]
+        .concat(),
+    );
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&curves).unwrap();
+    assert!(text.starts_with("# made here\n"), "{text}");
+    assert!(text.contains("walker-walk,ours test,2,20000,"), "{text}");
+
+    // The CSV alone gives the same cells: mean, interval and seed count of both seeds.
+    let (ok, from_csv, err) =
+        iqrl(&[&["report".as_ref(), "--reference".as_ref(), curves.as_os_str()][..], &at].concat());
+    assert!(ok, "{err}");
+    assert_eq!(cells(&from_csv, "walker-walk"), cells(&from_dirs, "walker-walk"));
+    assert!(from_csv.contains("| walker-walk | ours test | 2 |"), "{from_csv}");
+    let svg = tmp.path().join("recorded.svg");
+    let (ok, _, err) = iqrl(&[
+        "plot".as_ref(),
+        "--reference".as_ref(),
+        curves.as_os_str(),
+        "--out".as_ref(),
+        svg.as_os_str(),
+    ]);
+    assert!(ok, "{err}");
+    let drawn = std::fs::read_to_string(&svg).unwrap();
+    assert!(drawn.contains("ours test (2 seeds)") && drawn.contains("latent rank"), "{drawn}");
+
+    // The same runs twice would count as four seeds: refused, naming the seed.
+    let copy = tmp.path().join("copy.csv");
+    std::fs::copy(&curves, &copy).unwrap();
+    let (ok, _, err) = iqrl(&[
+        "report".as_ref(),
+        "--reference".as_ref(),
+        curves.as_os_str(),
+        "--reference".as_ref(),
+        copy.as_os_str(),
+    ]);
+    assert!(!ok && err.contains("seed 1 of `ours test` on walker-walk is given twice"), "{err}");
+    // Nothing to show at all is an error that says what to pass.
+    let (ok, _, err) = iqrl(&["report".as_ref()]);
+    assert!(!ok && err.contains("no runs to show"), "{err}");
 }

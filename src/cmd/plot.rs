@@ -3,6 +3,7 @@
 //! Runs are grouped by task (one row of panels per task) and, within a task, by their
 //! settings (config.toml less seed and `system.*`): each group is one curve, the mean
 //! over its seeds with a shaded 95% t-interval, labelled by the settings that differ.
+//! Recorded runs (a `--reference` CSV with a `seed` column) are grouped by method.
 
 use std::path::PathBuf;
 
@@ -16,15 +17,17 @@ use crate::plot::{data, draw, font};
 #[derive(Debug, Args)]
 pub struct PlotArgs {
     /// Run directories (written by `iqrl train` or `iqrl local`), or folders holding
-    /// them (a sweep directory).
-    #[arg(required = true, value_name = "RUN_DIR")]
+    /// them (a sweep directory). May be left out when `--reference` names recorded runs.
+    #[arg(value_name = "RUN_DIR")]
     runs: Vec<PathBuf>,
     /// Output file; `.png` or `.svg`.
     #[arg(long, default_value = "plot.png")]
     out: PathBuf,
     /// Reference curves to draw beside the runs (published peers, or runs of another
     /// implementation), a CSV with columns
-    /// `task,method,env_step,return_mean` (e.g. bench/reference/peers.csv).
+    /// `task,method,env_step,return_mean` (e.g. bench/reference/peers.csv). A CSV that
+    /// also has a `seed` column holds recorded runs (`iqrl report --curves`): each
+    /// method's seeds are drawn as one variant, as run directories are.
     /// Repeatable: each file's rows are added.
     #[arg(long, value_name = "CSV")]
     reference: Vec<PathBuf>,

@@ -5,7 +5,10 @@
 //! A run's return at step x is its eval curve at x (linear between evaluations); a run
 //! whose evaluations do not reach x does not count there, and the seed count of each
 //! cell says how many did. Arguments may be run directories or folders holding them
-//! (a sweep directory), searched to any depth.
+//! (a sweep directory), searched to any depth, and recorded runs (a `--reference` CSV
+//! with a `seed` column) count as run directories do. `--curves FILE` writes the runs'
+//! curves as such a CSV, so that a run's evidence outlives its run directory and seeds
+//! run apart can be combined later.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -14,25 +17,41 @@ use anyhow::{bail, Context};
 use clap::Args;
 
 use crate::plot::data::{self, Group, Reference};
+use crate::plot::recorded;
 
 /// Flags of this command.
 #[derive(Debug, Args)]
 pub struct ReportArgs {
     /// Run directories, or folders holding run directories (e.g. a sweep directory).
-    #[arg(required = true, value_name = "DIR")]
+    /// May be left out when `--reference` names recorded runs.
+    #[arg(value_name = "DIR")]
     runs: Vec<PathBuf>,
     /// Env steps to report the return at, comma-separated (default: a quarter, half and
     /// all of the longest run's last evaluation, rounded down to 1000s).
     #[arg(long, value_delimiter = ',', value_name = "STEPS")]
     at: Vec<u64>,
     /// Reference rows (a CSV with columns `task,method,env_step,return_mean`, e.g.
-    /// bench/reference/peers.csv); only the tasks of the runs are shown.
+    /// bench/reference/peers.csv); only the tasks of the runs are shown. A CSV that also
+    /// has a `seed` column holds recorded runs (see `--curves`): each method's seeds are
+    /// one variant, with a mean and interval as run directories get.
     /// Repeatable: each file's rows are added.
     #[arg(long, value_name = "CSV")]
     reference: Vec<PathBuf>,
     /// Also write the table to this file.
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
+    /// Write the runs' curves (eval return, rank, active codebook against env steps, per
+    /// seed) to this CSV, which `--reference` reads back as recorded runs.
+    #[arg(long, value_name = "FILE")]
+    curves: Option<PathBuf>,
+    /// The method name `--curves` gives the runs (default: the variant's label, e.g.
+    /// `iQRL`); only when they form one variant.
+    #[arg(long, value_name = "NAME", requires = "curves")]
+    method: Option<String>,
+    /// A comment line for the top of the `--curves` file (e.g. the command that made the
+    /// runs). Repeatable.
+    #[arg(long, value_name = "TEXT", requires = "curves")]
+    note: Vec<String>,
 }
 
 /// Runs the command.
@@ -43,6 +62,12 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
         bail!("--at 0: env steps to report must be positive");
     }
     let table = markdown(&groups, &refs, &at);
+    // Written before the table files so that a refused --method leaves nothing half done.
+    if let Some(path) = &a.curves {
+        let text = recorded::write(&groups, a.method.as_deref(), &a.note)?;
+        std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
+        eprintln!("wrote {}", path.display());
+    }
     print!("{table}");
     if let Some(out) = &a.out {
         std::fs::write(out, &table).with_context(|| format!("cannot write {}", out.display()))?;
@@ -125,6 +150,7 @@ mod tests {
     fn run(task: &str, lr: &str, curve: &[(f64, f64)]) -> Run {
         Run {
             task: task.into(),
+            seed: 1,
             settings: [("td3.lr".to_string(), lr.to_string())].into_iter().collect(),
             eval_return: curve.to_vec(),
             rank: Vec::new(),

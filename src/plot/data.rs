@@ -7,6 +7,8 @@ use std::path::Path;
 use anyhow::{bail, Context};
 use iqrl_common::rundir::RunDir;
 
+use super::recorded;
+
 /// A numeric CSV: header names and rows (comment lines `#...` skipped).
 #[derive(Debug, Clone, Default)]
 pub struct Table {
@@ -48,6 +50,19 @@ impl Table {
         self.columns.iter().position(|c| c == name)
     }
 
+    /// Indices of the columns `names`, which a `what` read from `path` must have; the
+    /// error names the file and every column needed.
+    pub fn require(&self, names: &[&str], what: &str, path: &Path) -> anyhow::Result<Vec<usize>> {
+        names
+            .iter()
+            .map(|n| {
+                self.col(n).with_context(|| {
+                    format!("{}: {what} needs the columns {}", path.display(), names.join(","))
+                })
+            })
+            .collect()
+    }
+
     /// `(x, y)` pairs of two numeric columns sorted by x, rows with a non-finite value
     /// dropped. Of rows with the same x the one written last wins: `iqrl train` ends
     /// with a final evaluation at the same env step as the periodic one before the last
@@ -71,11 +86,13 @@ impl Table {
     }
 }
 
-/// One run directory's curves.
+/// One run's curves: of a run directory, or recorded in a CSV ([`super::recorded`]).
 #[derive(Debug, Clone)]
 pub struct Run {
     /// Its task.
     pub task: String,
+    /// Its seed (`train.seed`).
+    pub seed: u64,
     /// Its config flattened to `section.key = value` (seed and system settings removed),
     /// from which the variant label is derived.
     pub settings: BTreeMap<String, String>,
@@ -196,6 +213,7 @@ impl Run {
         };
         Ok(Self {
             task: cfg.train.task.clone(),
+            seed: cfg.train.seed,
             settings,
             eval_return: eval.xy("env_step", "return_mean"),
             rank: rank_column.as_deref().map(|c| rank_table.xy("env_step", c)).unwrap_or_default(),
@@ -232,8 +250,9 @@ pub struct Group {
 }
 
 /// The runs under `paths` (see [`find_runs`]), loaded and grouped (see [`group`]), and
-/// the reference curves of every file of `references`: what `iqrl plot` and `iqrl
-/// report` both start from.
+/// what every file of `references` holds: published curves, or recorded runs of ours (a
+/// CSV with a `seed` column, [`super::recorded`]) grouped by method and shown as run
+/// directories are. What `iqrl plot` and `iqrl report` both start from.
 pub fn load_groups(
     paths: &[std::path::PathBuf],
     references: &[std::path::PathBuf],
@@ -243,10 +262,27 @@ pub fn load_groups(
         .map(|d| Run::load(d).with_context(|| format!("loading run {}", d.display())))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let mut refs = Vec::new();
+    let mut recorded_runs = Vec::new();
     for p in references {
-        refs.extend(read_references(p)?);
+        let t = Table::read(p)?;
+        if recorded::is_recorded(&t) {
+            recorded_runs.extend(recorded::runs(&t, p)?);
+        } else {
+            refs.extend(references_of(&t, p)?);
+        }
     }
-    Ok((group(runs), refs))
+    if runs.is_empty() && recorded_runs.is_empty() {
+        bail!(
+            "no runs to show: name run directories, or pass a recorded-runs CSV (one with a \
+             `seed` column, as `iqrl report --curves` writes) with --reference"
+        );
+    }
+    let mut groups = group(runs);
+    groups.extend(recorded::group(recorded_runs)?);
+    // One task's groups next to each other (run directories first): the figure has a
+    // row per task and the table a block per task.
+    groups.sort_by(|a, b| a.task.cmp(&b.task));
+    Ok((groups, refs))
 }
 
 /// Groups runs by task, then by settings; labels name the settings that differ.
@@ -374,18 +410,10 @@ pub struct Reference {
     pub points: Vec<(f64, f64)>,
 }
 
-/// Reads a reference CSV such as `bench/reference/peers.csv`.
-pub fn read_references(path: &Path) -> anyhow::Result<Vec<Reference>> {
-    let t = Table::read(path)?;
-    let need = ["task", "method", "env_step", "return_mean"];
-    let idx: Vec<usize> = need
-        .iter()
-        .map(|n| {
-            t.col(n).with_context(|| {
-                format!("{}: reference CSV needs columns {}", path.display(), need.join(","))
-            })
-        })
-        .collect::<anyhow::Result<_>>()?;
+/// The published curves of a reference CSV such as `bench/reference/peers.csv`, read
+/// from `path` (named in errors).
+fn references_of(t: &Table, path: &Path) -> anyhow::Result<Vec<Reference>> {
+    let idx = t.require(&["task", "method", "env_step", "return_mean"], "a reference CSV", path)?;
     let mut map: BTreeMap<(String, String), Vec<(f64, f64)>> = BTreeMap::new();
     for (i, r) in t.rows.iter().enumerate() {
         let num = |j: usize| {
@@ -424,6 +452,7 @@ mod tests {
     fn run(settings: &[(&str, &str)]) -> Run {
         Run {
             task: "cartpole-balance".into(),
+            seed: 1,
             settings: settings.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
             eval_return: vec![(1000.0, 1.0)],
             rank: Vec::new(),
