@@ -17,6 +17,7 @@
 //!   the latent has entries, has full numerical rank, and the rank with the authors'
 //!   relative tolerance is at most the absolute-tolerance rank.
 //! - The no-quantisation ablation runs and reports its rank (and no codebook).
+//! - The learning trajectory with the linear layers in bf16, where the CPU has bf16 units.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -105,6 +106,42 @@ fn seed_3_trajectory_of_the_sync_trainer_learns_cartpole_balance() {
     assert_eq!(col(start, "rank_full"), 64.0, "{start:?}");
     assert_ranks_ordered(start);
     assert!(col(last, "active_codebook_pct_mean") > 0.0);
+}
+
+/// The same trajectory with the linear layers in bf16 (`system.precision = "bf16"`) learns
+/// too. Measured on a 2-core AMD EPYC with `avx512_bf16` (family 26): 956 at 8 000 env steps,
+/// 548-595 at 16 000; 2 min 25 s wall at one thread. It runs only where the CPU has bf16 units:
+/// elsewhere libtorch emulates bf16 products, 15x slower than float32 at the paper's sizes
+/// (BENCHMARKS.md, "Mixed precision"), and says so instead.
+#[test]
+fn seed_3_trajectory_learns_cartpole_balance_in_bf16_where_the_cpu_has_bf16_units() {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    if !iqrl_common::precision::cpu_has_bf16_units(&cpuinfo) {
+        eprintln!(
+            "not run: this CPU has neither amx_bf16 nor avx512_bf16, so bf16 products would \
+             be emulated; the bf16 arithmetic itself is checked by agent_update's \
+             bf16_updates_track_float32_on_cpu"
+        );
+        return;
+    }
+    let (_t, dir) = tmp("learn-bf16");
+    let rows = train(
+        &dir,
+        16_000,
+        (SMALL_AGENT, SMALL),
+        &["system.precision=bf16", "system.torch_threads=1"],
+    );
+    let best_late = rows
+        .iter()
+        .filter(|r| col(r, "updates") > 0.0)
+        .map(|r| col(r, "return_mean"))
+        .fold(f64::MIN, f64::max);
+    let returns: Vec<f64> = rows.iter().map(|r| col(r, "return_mean")).collect();
+    assert!(
+        best_late > LEARN_THRESHOLD,
+        "bf16 eval returns {returns:?} never passed {LEARN_THRESHOLD}"
+    );
+    assert!(col(rows.last().unwrap(), "active_codebook_pct_mean") > 0.0);
 }
 
 #[test]
