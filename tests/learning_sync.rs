@@ -91,13 +91,7 @@ fn seed_3_trajectory_of_the_sync_trainer_learns_cartpole_balance() {
     let rows = train(&dir, 16_000, (SMALL_AGENT, SMALL), &[]);
     let last = rows.last().unwrap();
     assert_eq!(col(last, "env_step"), 16_000.0);
-    let best_late = rows
-        .iter()
-        .filter(|r| col(r, "updates") > 0.0)
-        .map(|r| col(r, "return_mean"))
-        .fold(f64::MIN, f64::max);
-    let returns: Vec<f64> = rows.iter().map(|r| col(r, "return_mean")).collect();
-    assert!(best_late > LEARN_THRESHOLD, "eval returns {returns:?} never passed {LEARN_THRESHOLD}");
+    assert_learned(&rows);
     // The start-of-training row (before any update): 32 x 2 latent entries, a square
     // diagnostic batch of full numerical rank; the relative tolerance max(t, t * s_max)
     // counts no more singular values than the absolute one.
@@ -131,16 +125,7 @@ fn seed_3_trajectory_learns_cartpole_balance_in_bf16_where_the_cpu_has_bf16_unit
         (SMALL_AGENT, SMALL),
         &["system.precision=bf16", "system.torch_threads=1"],
     );
-    let best_late = rows
-        .iter()
-        .filter(|r| col(r, "updates") > 0.0)
-        .map(|r| col(r, "return_mean"))
-        .fold(f64::MIN, f64::max);
-    let returns: Vec<f64> = rows.iter().map(|r| col(r, "return_mean")).collect();
-    assert!(
-        best_late > LEARN_THRESHOLD,
-        "bf16 eval returns {returns:?} never passed {LEARN_THRESHOLD}"
-    );
+    assert_learned(&rows);
     assert!(col(rows.last().unwrap(), "active_codebook_pct_mean") > 0.0);
 }
 
@@ -172,6 +157,17 @@ fn same_seed_same_eval_csv_and_no_quantisation_reports_rank() {
         assert!(col(r, "active_codebook_pct_mean").is_nan(), "no codebook without FSQ");
         assert!(col(r, "condition_number").is_finite());
     }
+}
+
+/// Some evaluation after learning starts passes [`LEARN_THRESHOLD`].
+fn assert_learned(rows: &[Vec<(String, f64)>]) {
+    let best_late = rows
+        .iter()
+        .filter(|r| col(r, "updates") > 0.0)
+        .map(|r| col(r, "return_mean"))
+        .fold(f64::MIN, f64::max);
+    let returns: Vec<f64> = rows.iter().map(|r| col(r, "return_mean")).collect();
+    assert!(best_late > LEARN_THRESHOLD, "eval returns {returns:?} never passed {LEARN_THRESHOLD}");
 }
 
 /// Rank at a larger tolerance never exceeds rank at a smaller one, and the relative
