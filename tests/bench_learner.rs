@@ -66,6 +66,24 @@ fn fp32_and_bf16_are_timed_beside_both_peers() {
     }
 }
 
+/// Without `--precision` the config's `system.precision` is timed, so a `--set` (and the
+/// single-seed processes `iqrl bench seeds` starts with the user's `--set`s) times what a
+/// run with that config computes in; the default stays fp32.
+#[test]
+fn without_precision_flag_the_configs_precision_is_timed() {
+    for (set, name) in [(None, "fp32"), (Some("system.precision=bf16"), "bf16")] {
+        let mut cmd = bench();
+        cmd.args(["--rounds", "1"]);
+        if let Some(kv) = set {
+            cmd.args(["--set", kv]);
+        }
+        let out = run_ok(&mut cmd);
+        let results: Vec<&str> = out.lines().filter(|l| l.starts_with("result ")).collect();
+        assert_eq!(results.len(), 1, "{out}");
+        assert!(results[0].contains(&format!("precision={name}")), "{set:?}: {out}");
+    }
+}
+
 #[test]
 fn a_precision_that_does_not_exist_is_refused_by_name() {
     let out = bench().args(["--precision", "fp32,fp16"]).output().unwrap();

@@ -59,8 +59,10 @@ pub struct BenchLearnerArgs {
     /// With `--peer`: also the peer under `torch.autocast` in bf16, as a second peer.
     #[arg(long, requires = "peer")]
     peer_autocast: bool,
-    /// The precisions of ours to time side by side, comma separated (fp32, bf16, auto).
-    #[arg(long, value_delimiter = ',', default_value = "fp32")]
+    /// The precisions of ours to time side by side, comma separated (fp32, bf16, auto);
+    /// without it, the config's `system.precision` (so `--set system.precision=bf16` times
+    /// bf16, as in a run).
+    #[arg(long, value_delimiter = ',')]
     precision: Vec<String>,
 }
 
@@ -71,11 +73,12 @@ pub fn run(a: BenchLearnerArgs) -> anyhow::Result<()> {
     if !a.only_task && !task.starts_with("dog") {
         tasks.push("dog-run".into());
     }
-    // Every name is checked before anything is built; clap gives at least one.
-    let precisions: Vec<Precision> =
+    // Every name is checked before anything is built.
+    let named: Vec<Precision> =
         a.precision.iter().map(|n| parse_precision(n)).collect::<anyhow::Result<_>>()?;
     for (i, t) in tasks.into_iter().enumerate() {
         let cfg = super::config_on(&a.config, &t, &a.device)?;
+        let precisions = if named.is_empty() { vec![cfg.system.precision] } else { named.clone() };
         if i == 0 {
             // As in a run: `system.torch_threads` (0: libtorch's default), the peer alike.
             if cfg.system.torch_threads > 0 {
