@@ -8,6 +8,7 @@
 //! - [`env`]: the [`env::BatchEnv`] trait (K environments in lockstep), the run's
 //!   environment seeds and the evaluation routine everyone shares.
 //! - [`fsq`]: Finite Scalar Quantization (Mentzer et al. 2023).
+//! - [`fused`]: LayerNorm -> affine -> Mish as one CPU kernel (`csrc/norm_mish.cpp`).
 //! - [`nets`]: the networks (MLP blocks, encoder, dynamics, actor, critics) with stable
 //!   parameter names.
 //! - [`precision`]: `system.precision`, the linear layers in bf16 inside a scope.
@@ -21,6 +22,7 @@ pub mod config;
 pub mod env;
 pub mod error;
 pub mod fsq;
+pub mod fused;
 pub mod gym_table;
 pub mod nets;
 pub mod precision;

@@ -2,7 +2,8 @@
 //! dynamics, the actor, the critic ensemble, and [`ActingPolicy`] (encoder + actor, what
 //! an actor process runs).
 //!
-//! Every hidden layer is Linear -> LayerNorm -> Mish, the last layer a plain Linear.
+//! Every hidden layer is Linear -> LayerNorm -> Mish, the last layer a plain Linear; the
+//! LayerNorm -> Mish part is [`crate::fused::norm_mish`] (one kernel each way on CPU).
 //! Parameter names are the struct fields' paths, e.g. `encoder.0.linear.weight`,
 //! `encoder.1.weight`, `actor.2.bias`, `critic.0.weight` (tch joins path parts with `.`).
 //! The encoder and the critics are initialised as `encoder.init` and `td3.critic_init`
@@ -13,14 +14,19 @@
 //! default `nn.Linear` initialisation (uniform in +-1/sqrt(fan_in)).
 //!
 //! Every matrix product goes through [`crate::precision`], so that inside a bf16
-//! [`crate::precision::scope`] the linear layers compute in bfloat16 and return float32.
+//! [`crate::precision::scope`] the linear layers compute in bfloat16 and return float32
+//! (a hidden layer's product goes to the fused block in bf16, which reads it as it is).
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{Config, Init};
 use crate::fsq::Fsq;
+use crate::fused;
 use crate::precision;
+
+/// LayerNorm's epsilon (PyTorch's default, as the authors' `nn.LayerNorm`).
+const LN_EPS: f64 = 1e-5;
 
 /// How the weights of a layer are initialised (the config's [`Init`]).
 pub type LayerInit = Init;
@@ -68,7 +74,14 @@ fn dense(l: &nn::Linear, x: &Tensor) -> Tensor {
 
 impl Module for NormedLinear {
     fn forward(&self, x: &Tensor) -> Tensor {
-        self.norm.forward(&dense(&self.linear, x)).mish()
+        let (w, b) = (self.norm.ws.as_ref(), self.norm.bs.as_ref());
+        // The product stays bf16 under bf16: the fused block reads it as it is.
+        fused::norm_mish(
+            &precision::linear_native(x, &self.linear.ws, self.linear.bs.as_ref()),
+            w.expect("affine LayerNorm"),
+            b.expect("affine LayerNorm"),
+            LN_EPS,
+        )
     }
 }
 
@@ -269,18 +282,31 @@ impl EnsembleLinear {
         precision::baddbmm(&self.bias, x, &self.weight)
     }
 
+    /// [`Self::forward`] with the result in the compute kind (bf16 under bf16), for a
+    /// following [`fused::norm_mish`].
+    fn forward_native(&self, x: &Tensor) -> Tensor {
+        precision::baddbmm_native(&self.bias, x, &self.weight)
+    }
+
     /// The layer applied to `cat([x1, x2], -1)` without building the concatenation: the
     /// weight's rows are split, `b + x1 W[.., :n1, ..] + x2 W[.., n1:, ..]`, so autograd
     /// computes no gradient for an input that does not need one (the latent in TD3's
-    /// actor step). `[B, n1], [B, n2] -> [E, B, out]`.
+    /// actor step). `[B, n1], [B, n2] -> [E, B, out]`, float32.
     pub fn forward_split(&self, x1: &Tensor, x2: &Tensor) -> Tensor {
+        self.forward_split_native(x1, x2).to_kind(Kind::Float)
+    }
+
+    /// [`Self::forward_split`] with the result in the compute kind, for a following
+    /// [`fused::norm_mish`] (the inner product is the outer one's bias, so it stays in
+    /// the compute kind too).
+    fn forward_split_native(&self, x1: &Tensor, x2: &Tensor) -> Tensor {
         let e = self.weight.size()[0];
         let (b, n1, n2) = (x1.size()[0], x1.size()[1], x2.size()[1]);
         let w1 = self.weight.narrow(1, 0, n1);
         let w2 = self.weight.narrow(1, n1, n2);
         let x1 = x1.unsqueeze(0).expand([e, b, n1], false);
         let x2 = x2.unsqueeze(0).expand([e, b, n2], false);
-        precision::baddbmm(&precision::baddbmm(&self.bias, &x1, &w1), &x2, &w2)
+        precision::baddbmm_native(&precision::baddbmm_native(&self.bias, &x1, &w1), &x2, &w2)
     }
 
     /// Member `k` alone, `[B, in] -> [B, out]` (the straightforward reference path).
@@ -312,22 +338,19 @@ impl EnsembleNormedLinear {
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        self.norm_mish(self.linear.forward(x))
+        self.norm_mish(self.linear.forward_native(x))
     }
 
     /// LayerNorm (per member) then Mish of a linear output `[E, B, out]`.
     fn norm_mish(&self, h: Tensor) -> Tensor {
-        let out = *h.size().last().unwrap();
-        let t: Option<&Tensor> = None;
-        (h.layer_norm([out], t, t, 1e-5, true) * &self.norm_weight + &self.norm_bias).mish()
+        fused::norm_mish(&h, &self.norm_weight, &self.norm_bias, LN_EPS)
     }
 
     fn forward_member(&self, k: i64, x: &Tensor) -> Tensor {
         let h = self.linear.forward_member(k, x);
-        let out = *h.size().last().unwrap();
         let w = self.norm_weight.get(k).squeeze_dim(0);
         let b = self.norm_bias.get(k).squeeze_dim(0);
-        h.layer_norm([out], Some(&w), Some(&b), 1e-5, true).mish()
+        fused::norm_mish(&h, &w, &b, LN_EPS)
     }
 }
 
@@ -369,7 +392,7 @@ impl CriticEnsemble {
         let Some((first, rest)) = self.hidden.split_first() else {
             return self.out.forward_split(z, a).squeeze_dim(-1);
         };
-        let mut h = first.norm_mish(first.linear.forward_split(z, a));
+        let mut h = first.norm_mish(first.linear.forward_split_native(z, a));
         for b in rest {
             h = b.forward(&h);
         }

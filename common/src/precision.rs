@@ -4,9 +4,12 @@
 //! What runs in bf16 is exactly the matrix products of the linear layers
 //! ([`linear`], [`baddbmm`]): their inputs, weights and biases are cast to bf16 for the
 //! product and the result is cast back, so the backward of the product runs in bf16 too
-//! and the gradients reach the float32 master weights through the casts. The master
-//! weights, the optimisers' moments, LayerNorm (its statistics are taken on the
-//! float32 output), FSQ's rounding, the losses, the TD targets and the Polyak/EMA steps
+//! and the gradients reach the float32 master weights through the casts. (A hidden
+//! layer's product is not cast back on CPU: [`linear_native`] hands the bf16 result to
+//! [`crate::fused::norm_mish`], which reads it and writes its bf16 output in float32
+//! arithmetic, the same values without the casts.) The master
+//! weights, the optimisers' moments, LayerNorm (its statistics are computed in float32),
+//! FSQ's rounding, the losses, the TD targets and the Polyak/EMA steps
 //! stay float32: FSQ rounds to a grid of at most 8 levels per channel, and the small
 //! Polyak steps (tau = 0.005) would vanish below bf16's 8-bit mantissa.
 //!
@@ -82,13 +85,18 @@ pub fn current() -> Compute {
 
 /// `x W^T + b` in the current compute kind, float32 out. `[.., in] -> [.., out]`.
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Tensor {
+    linear_native(x, weight, bias).to_kind(Kind::Float)
+}
+
+/// [`linear`] with the result left in the compute kind (bf16 under bf16), for a
+/// consumer that reads bf16 itself: [`crate::fused::norm_mish`], which saves the two
+/// casts per layer and direction that a float32 result costs.
+pub fn linear_native(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Tensor {
     match current() {
         Compute::Fp32 => x.linear(weight, bias),
         Compute::Bf16 => {
             let b = bias.map(|b| b.to_kind(Kind::BFloat16));
-            x.to_kind(Kind::BFloat16)
-                .linear(&weight.to_kind(Kind::BFloat16), b.as_ref())
-                .to_kind(Kind::Float)
+            x.to_kind(Kind::BFloat16).linear(&weight.to_kind(Kind::BFloat16), b.as_ref())
         }
     }
 }
@@ -96,11 +104,16 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Tensor {
 /// `bias + x @ weight` batched over the leading dimension, in the current compute kind,
 /// float32 out. `[E, 1, out], [E, B, in], [E, in, out] -> [E, B, out]`.
 pub fn baddbmm(bias: &Tensor, x: &Tensor, weight: &Tensor) -> Tensor {
+    baddbmm_native(bias, x, weight).to_kind(Kind::Float)
+}
+
+/// [`baddbmm`] with the result left in the compute kind (see [`linear_native`]).
+pub fn baddbmm_native(bias: &Tensor, x: &Tensor, weight: &Tensor) -> Tensor {
     match current() {
         Compute::Fp32 => bias.baddbmm(x, weight, 1.0, 1.0),
         Compute::Bf16 => {
             let bf = |t: &Tensor| t.to_kind(Kind::BFloat16);
-            bf(bias).baddbmm(&bf(x), &bf(weight), 1.0, 1.0).to_kind(Kind::Float)
+            bf(bias).baddbmm(&bf(x), &bf(weight), 1.0, 1.0)
         }
     }
 }

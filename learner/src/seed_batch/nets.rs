@@ -12,6 +12,7 @@ use tch::nn;
 use tch::{Kind, Tensor};
 
 use iqrl_common::fsq::Fsq;
+use iqrl_common::fused;
 use iqrl_common::precision;
 
 /// LayerNorm's epsilon, PyTorch's default (the single-seed networks use it too).
@@ -67,7 +68,13 @@ impl Linear {
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        precision::baddbmm(&self.bias.unsqueeze(1), x, &self.weight.transpose(1, 2))
+        self.forward_native(x).to_kind(Kind::Float)
+    }
+
+    /// The product left in the compute kind (bf16 under bf16) for a following
+    /// [`norm_mish`], which reads bf16 itself.
+    fn forward_native(&self, x: &Tensor) -> Tensor {
+        precision::baddbmm_native(&self.bias.unsqueeze(1), x, &self.weight.transpose(1, 2))
     }
 }
 
@@ -89,7 +96,7 @@ impl NormedLinear {
 
     fn forward(&self, x: &Tensor) -> Tensor {
         norm_mish(
-            self.linear.forward(x),
+            self.linear.forward_native(x),
             &self.norm_weight.unsqueeze(1),
             &self.norm_bias.unsqueeze(1),
         )
@@ -97,10 +104,9 @@ impl NormedLinear {
 }
 
 /// LayerNorm over the last dimension with affine `w`, `b` (broadcast), then Mish.
+/// (One fused kernel on CPU, `iqrl_common::fused`.)
 fn norm_mish(h: Tensor, w: &Tensor, b: &Tensor) -> Tensor {
-    let out = *h.size().last().expect("a layer output has a last dimension");
-    let t: Option<&Tensor> = None;
-    (h.layer_norm([out], t, t, LN_EPS, true) * w + b).mish()
+    fused::norm_mish(&h, w, b, LN_EPS)
 }
 
 /// An MLP per seed: hidden blocks `p.0 .. p.{k-1}`, output layer `p.k`.
@@ -212,10 +218,10 @@ impl Critic {
         for l in &self.layers {
             let (i, o) = (l.weight.size()[2], l.weight.size()[3]);
             let flat = |t: &Tensor| t.reshape([s * e, 1, o]);
-            let y = precision::baddbmm(&flat(&l.bias), &h, &l.weight.reshape([s * e, i, o]));
+            let y = precision::baddbmm_native(&flat(&l.bias), &h, &l.weight.reshape([s * e, i, o]));
             h = match &l.norm {
                 Some((nw, nb)) => norm_mish(y, &flat(nw), &flat(nb)),
-                None => y,
+                None => y.to_kind(Kind::Float),
             };
         }
         h.view([s, e, b])
