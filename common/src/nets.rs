@@ -25,8 +25,9 @@ use crate::fsq::Fsq;
 use crate::fused;
 use crate::precision;
 
-/// LayerNorm's epsilon (PyTorch's default, as the authors' `nn.LayerNorm`).
-const LN_EPS: f64 = 1e-5;
+/// LayerNorm's epsilon (PyTorch's default, as the authors' `nn.LayerNorm`); the
+/// seed-batched networks use the same.
+pub const LN_EPS: f64 = 1e-5;
 
 /// How the weights of a layer are initialised (the config's [`Init`]).
 pub type LayerInit = Init;

@@ -13,10 +13,8 @@ use tch::{Kind, Tensor};
 
 use iqrl_common::fsq::Fsq;
 use iqrl_common::fused;
+use iqrl_common::nets::LN_EPS;
 use iqrl_common::precision;
-
-/// LayerNorm's epsilon, PyTorch's default (the single-seed networks use it too).
-const LN_EPS: f64 = 1e-5;
 
 /// A store holding every variable of `stores` (all built by the same code, so with the
 /// same names and shapes) stacked on a new leading dimension, in the order given.
