@@ -1,7 +1,8 @@
 //! Generates the gRPC types of `proto/iqrl/v1/*.proto` (messages, client and server)
 //! with tonic-prost-build, using the vendored `protoc` so no system protoc is needed,
-//! and compiles the fused LayerNorm/Mish kernel (`csrc/norm_mish.cpp`, see `src/fused.rs`)
-//! against the libtorch headers of the torch wheel that `LIBTORCH` names (`.cargo/config.toml`).
+//! and compiles the fused CPU kernels (`csrc/norm_mish.cpp`, see `src/fused.rs`, and
+//! `csrc/fsq.cpp`, see `src/fsq.rs`) against the libtorch headers of the torch wheel that
+//! `LIBTORCH` names (`.cargo/config.toml`).
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     compile_kernels()?;
@@ -30,13 +31,15 @@ fn compile_kernels() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
-    let src = "csrc/norm_mish.cpp";
-    println!("cargo:rerun-if-changed={src}");
+    let sources = ["csrc/norm_mish.cpp", "csrc/fsq.cpp"];
+    for f in sources.iter().chain(&["csrc/vec_math.h"]) {
+        println!("cargo:rerun-if-changed={f}");
+    }
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     cc::Build::new()
         .cpp(true)
         .pic(true)
-        .file(src)
+        .files(sources)
         .include(&include)
         .include(include.join("torch/csrc/api/include"))
         .std("c++17")
@@ -44,7 +47,7 @@ fn compile_kernels() -> Result<(), Box<dyn std::error::Error>> {
         .flag("-fopenmp-simd")
         .flag(format!("-D_GLIBCXX_USE_CXX11_ABI={abi}"))
         .flag("-DGLOG_USE_GLOG_EXPORT")
-        // The libtorch headers warn under -Wall; the kernel itself is small.
+        // The libtorch headers warn under -Wall; the kernels themselves are small.
         .warnings(false)
         .compile("iqrl_kernels");
     println!("cargo:rustc-link-search=native={}", torch.join("lib").display());

@@ -29,28 +29,11 @@
 #include <mutex>
 #include <vector>
 
+#include "vec_math.h"
+
 namespace {
 
-// e^x for float, branch-free so that the row loops vectorise: Cody-Waite range reduction
-// x = n ln2 + r and Cephes' degree-6 polynomial for e^r (relative error about 1e-7),
-// 2^n built in the exponent bits. Inputs are clamped to the normal float range.
-// (Ternaries and the 1.5 * 2^23 rounding trick instead of std::min/max and std::floor:
-// GCC vectorises these.)
-inline float exp_f32(float x) {
-  x = x < -87.3f ? -87.3f : x;
-  x = x > 88.3f ? 88.3f : x;
-  const float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
-  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-  return p * __builtin_bit_cast(float, bits);
-}
+using namespace iqrl;
 
 // e^y clamped at y = 20, where tanh(softplus(y)) is 1 to float precision: n stays finite.
 inline float exp_mish(float y) { return exp_f32(y < 20.0f ? y : 20.0f); }
@@ -59,19 +42,6 @@ inline float exp_mish(float y) { return exp_f32(y < 20.0f ? y : 20.0f); }
 inline float tanh_softplus(float e) {
   const float n = e * (e + 2.0f);
   return n / (n + 2.0f);
-}
-
-// bfloat16 as its 16 bits; conversions as ATen's (round to nearest even, NaN kept).
-using bf16_bits = uint16_t;
-inline float load(const float* p, int64_t j) { return p[j]; }
-inline float load(const bf16_bits* p, int64_t j) {
-  return __builtin_bit_cast(float, static_cast<uint32_t>(p[j]) << 16);
-}
-inline void store(float* p, int64_t j, float v) { p[j] = v; }
-inline void store(bf16_bits* p, int64_t j, float v) {
-  const uint32_t u = __builtin_bit_cast(uint32_t, v);
-  const uint32_t rounded = (u + 0x7FFFu + ((u >> 16) & 1u)) >> 16;
-  p[j] = static_cast<bf16_bits>(v != v ? 0x7FC0u : rounded);
 }
 
 struct Shape {
@@ -114,13 +84,6 @@ __attribute__((always_inline)) inline void forward_rows(const T* h, const float*
   }
 }
 
-// One clone set per element type (target_clones does not apply to templates). Elsewhere
-// than x86-64 the compiler's own target is used.
-#if defined(__x86_64__)
-#define IQRL_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define IQRL_CLONES
-#endif
 IQRL_CLONES void forward_f32(const float* h, const float* w, const float* b, float* out,
                              float* mean, float* rstd, Shape s, int64_t begin, int64_t end,
                              float eps) {

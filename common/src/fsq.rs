@@ -7,8 +7,28 @@
 //! `half_l = (L - 1)(1 + eps) / 2`, `offset = 0.5` for even L else 0,
 //! `shift = atanh(offset / half_l)`, `bound(v) = tanh(v + shift) * half_l - offset`,
 //! `q = round_ste(bound(v))`, `code = q / floor(L / 2)`.
+//!
+//! On CPU in float32 the whole of it, forward and the straight-through backward, is one
+//! kernel (`csrc/fsq.cpp`): composed from ATen ops it is seven passes whose per-channel
+//! constants broadcast over a last dimension of c entries, which does not vectorise.
+//! Everything else (CUDA, other kinds) takes [`Fsq::quantize_composed`], the reference
+//! the tests compare the kernel with.
 
-use tch::{Kind, Tensor};
+use std::ffi::{c_char, CStr};
+
+use tch::{Device, Kind, Tensor};
+
+unsafe extern "C" {
+    fn iqrl_fsq(
+        x: *const torch_sys::C_tensor,
+        shift: *const torch_sys::C_tensor,
+        half_l: *const torch_sys::C_tensor,
+        offset: *const torch_sys::C_tensor,
+        half_width: *const torch_sys::C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> *mut torch_sys::C_tensor;
+}
 
 /// The eps of the bound (the reference library's default).
 const EPS: f64 = 1e-3;
@@ -86,6 +106,42 @@ impl Fsq {
         let c = self.channels();
         let last = *shape.last().expect("FSQ input has at least one dimension");
         assert!(last % c == 0, "FSQ input's last dimension {last} is not a multiple of {c}");
+        if x.device() != Device::Cpu
+            || x.kind() != Kind::Float
+            || self.half_l.device() != Device::Cpu
+        {
+            return self.quantize_composed(x);
+        }
+        let mut err = [0 as c_char; 512];
+        let consts = [&self.shift, &self.half_l, &self.offset, &self.half_width];
+        // SAFETY: the five pointers are live tensors borrowed for the call; the kernel
+        // returns a new heap tensor that `from_ptr` takes ownership of, or null with a
+        // NUL-terminated message in `err`.
+        unsafe {
+            let [shift, half_l, offset, half_width] = consts.map(|t| t.as_ptr());
+            let out = iqrl_fsq(
+                x.as_ptr(),
+                shift,
+                half_l,
+                offset,
+                half_width,
+                err.as_mut_ptr(),
+                err.len(),
+            );
+            if out.is_null() {
+                let why = CStr::from_ptr(err.as_ptr()).to_string_lossy();
+                panic!("FSQ on x {shape:?}: {why}");
+            }
+            Tensor::from_ptr(out)
+        }
+    }
+
+    /// [`Fsq::quantize`] from ATen ops (CUDA, kinds other than float32; the reference).
+    pub fn quantize_composed(&self, x: &Tensor) -> Tensor {
+        let shape = x.size();
+        let c = self.channels();
+        let last = *shape.last().expect("FSQ input has at least one dimension");
+        assert!(last % c == 0, "FSQ input's last dimension {last} is not a multiple of {c}");
         let mut grouped = shape.clone();
         *grouped.last_mut().unwrap() = last / c;
         grouped.push(c);
@@ -149,6 +205,77 @@ mod tests {
         let idx: Vec<i64> =
             Vec::try_from(f.indices(&codes.narrow(0, 0, 1)).flatten(0, -1)).unwrap();
         assert_eq!(idx, vec![0]);
+    }
+
+    /// Codes of the kernel and the composed ops, and the inputs whose bound lies within
+    /// 1e-5 of a rounding boundary (where tanh's last bits may round either way).
+    fn codes_and_ties(f: &Fsq, x: &Tensor) -> (Tensor, Tensor, Tensor) {
+        let fused = f.quantize(x);
+        let composed = f.quantize_composed(x);
+        let c = f.channels();
+        let mut grouped = x.size();
+        *grouped.last_mut().unwrap() /= c;
+        grouped.push(c);
+        let v = x.to_kind(Kind::Double).reshape(grouped.as_slice());
+        let b = (v + f.shift.to_kind(Kind::Double)).tanh() * f.half_l.to_kind(Kind::Double)
+            - f.offset.to_kind(Kind::Double);
+        let tie = ((&b - b.floor()) - 0.5).abs().lt(1e-5).reshape(x.size().as_slice());
+        (fused, composed, tie)
+    }
+
+    fn assert_codes_match(f: &Fsq, x: &Tensor) {
+        let (fused, composed, tie) = codes_and_ties(f, x);
+        assert_eq!(fused.size(), composed.size());
+        assert_eq!(fused.kind(), Kind::Float);
+        let differ = fused.ne_tensor(&composed).logical_and(&tie.logical_not());
+        let n = i64::try_from(differ.sum(Kind::Int64)).unwrap();
+        assert_eq!(n, 0, "{n} codes differ away from a rounding boundary, levels {:?}", f.levels);
+        let ties = i64::try_from(tie.sum(Kind::Int64)).unwrap();
+        assert!(ties * 1000 < x.numel() as i64, "{ties} near-ties: the check compares little");
+    }
+
+    #[test]
+    fn kernel_codes_match_the_composed_ops() {
+        tch::manual_seed(7);
+        let f = Fsq::new(&[8, 8], Device::Cpu);
+        // Wide inputs (std 3) reach the saturated ends; rows of 512 as the walker latent.
+        assert_codes_match(&f, &(Tensor::randn([300, 512], (Kind::Float, Device::Cpu)) * 3.0));
+        // Three channels, a row of 15 (not a multiple of the vector length), 3-D input.
+        let f = Fsq::new(&[8, 6, 5], Device::Cpu);
+        assert_codes_match(&f, &(Tensor::randn([7, 33, 15], (Kind::Float, Device::Cpu)) * 2.0));
+        // Non-contiguous input.
+        let x = Tensor::randn([15, 40], (Kind::Float, Device::Cpu)).tr();
+        assert_codes_match(&f, &x);
+    }
+
+    #[test]
+    fn kernel_gradient_matches_the_composed_straight_through_gradient() {
+        tch::manual_seed(8);
+        let f = Fsq::new(&[8, 6, 5], Device::Cpu);
+        let x = Tensor::randn([64, 3, 30], (Kind::Float, Device::Cpu)) * 2.0;
+        let g = Tensor::randn([64, 3, 30], (Kind::Float, Device::Cpu));
+        let grad = |q: fn(&Fsq, &Tensor) -> Tensor| {
+            let leaf = x.copy().set_requires_grad(true);
+            let y = q(&f, &leaf);
+            assert!(y.requires_grad());
+            (&y * &g).sum(Kind::Float).backward();
+            (y.detach(), leaf.grad())
+        };
+        let (fused, dfused) = grad(Fsq::quantize);
+        let (_, dcomposed) = grad(Fsq::quantize_composed);
+        let err = (&dfused - &dcomposed).abs().max().double_value(&[]);
+        assert!(err < 1e-5, "max |d fused - d composed| = {err:e}");
+        // The gradient path gives the codes the no-gradient path gives.
+        let plain = tch::no_grad(|| f.quantize(&x));
+        assert!(!plain.requires_grad());
+        assert!(fused.equal(&plain), "codes with and without a gradient differ");
+    }
+
+    #[test]
+    fn kinds_the_kernel_does_not_take_use_the_composed_ops() {
+        let f = Fsq::new(&[8, 8], Device::Cpu);
+        let x = (Tensor::randn([16, 64], (Kind::Float, Device::Cpu)) * 2.0).to_kind(Kind::Double);
+        assert!(f.quantize(&x).equal(&f.quantize_composed(&x)));
     }
 
     #[test]

@@ -7,7 +7,8 @@
 //!   [`gym_table`]: Gymnasium's MuJoCo tasks with their specs and our presets.
 //! - [`env`]: the [`env::BatchEnv`] trait (K environments in lockstep), the run's
 //!   environment seeds and the evaluation routine everyone shares.
-//! - [`fsq`]: Finite Scalar Quantization (Mentzer et al. 2023).
+//! - [`fsq`]: Finite Scalar Quantization (Mentzer et al. 2023), one CPU kernel in float32
+//!   (`csrc/fsq.cpp`).
 //! - [`fused`]: LayerNorm -> affine -> Mish as one CPU kernel (`csrc/norm_mish.cpp`).
 //! - [`nets`]: the networks (MLP blocks, encoder, dynamics, actor, critics) with stable
 //!   parameter names.
