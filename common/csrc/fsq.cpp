@@ -4,10 +4,10 @@
 // tanh, mul, sub, round, sub, add, div) and three backward, and each broadcasts a
 // per-channel constant of c entries (c = 2 for levels [8, 8]) over the grouped view
 // [..., d, c]: TensorIterator's inner loop is then c elements long and does not
-// vectorise. Measured on the update's latents ([1536, 512], 2 threads) that took 4-5 ms
-// forward and backward against 2.6-3.0 ms for the same ops on rows of constants. Here the
-// constants are laid out once along a row of d * c entries and each row is one vectorised
-// pass:
+// vectorise. Measured on the update's latents ([1536, 512], 2 threads) that took
+// 4.1-5.2 ms forward and backward, against 2.6-3.0 ms for the same ops on rows of
+// constants. Here the constants are laid out once along a row of d * c entries and each
+// row is one vectorised pass:
 //   v = x + shift,  t = tanh(v),  b = t * half_l - offset,  code = round(b) / floor(L/2),
 // and, when a gradient is wanted, the straight-through factor of the same pass,
 //   d code / d x = (1 - t^2) * half_l / floor(L/2),
@@ -82,7 +82,8 @@ std::pair<at::Tensor, at::Tensor> fsq_forward(const at::Tensor& x_in, const at::
                                                const at::Tensor& half_l,
                                                const at::Tensor& offset,
                                                const at::Tensor& half_width, bool want_factor) {
-  TORCH_CHECK(x_in.scalar_type() == at::kFloat && x_in.is_cpu(), "fsq: x must be a float32 CPU tensor");
+  TORCH_CHECK(x_in.scalar_type() == at::kFloat && x_in.is_cpu(),
+              "fsq: x must be a float32 CPU tensor");
   TORCH_CHECK(x_in.dim() >= 1 && x_in.size(-1) > 0, "fsq: x needs a non-empty last dimension");
   const int64_t c = shift.numel();
   const int64_t cols = x_in.size(-1);
