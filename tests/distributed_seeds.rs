@@ -197,6 +197,6 @@ fn what_a_group_cannot_train_is_refused_before_anything_is_written() {
         assert!(!group.exists(), "{extra:?} left {} behind", group.display());
     };
     refused(&["--seeds", "1,1"], "--seeds lists seed 1 twice");
-    refused(&["--seeds", "1,2", "--set", "encoder.enabled=false"], "encoder.enabled = false");
+    refused(&["--seeds", "1,2", "--set", "system.cuda_graphs=true"], "system.cuda_graphs = true");
     refused(&["--seeds", "1,2", "--seed", "3"], "--seed");
 }

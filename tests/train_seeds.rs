@@ -138,6 +138,26 @@ fn each_seed_of_a_group_is_a_single_seed_run_directory_and_the_group_resumes() {
     }
 }
 
+/// The paper's TD3 baseline (no representation learning) trains as a group too: a run
+/// directory per seed, evaluated after its updates, the seeds different agents.
+#[test]
+fn a_plain_td3_group_trains_a_run_per_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let group = tmp.path().join("td3");
+    let mut cmd = train(&["--seeds", "1,2"], &group, 3000);
+    cmd.args(["--set", "encoder.enabled=false"]);
+    let out = run_ok(&mut cmd);
+    assert!(out.contains("seed 1: final eval") && out.contains("seed 2: final eval"), "{out}");
+    let (s1, s2) = (group.join("s1"), group.join("s2"));
+    for dir in [&s1, &s2] {
+        let cfg = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+        assert!(cfg.contains("enabled = false"), "{cfg}");
+        assert_eq!(row_steps(&dir.join("eval.csv")), vec![1000, 2000, 3000, 3000]);
+        assert!(lines(&dir.join("train.csv")).len() > 1, "{} logged no update", dir.display());
+    }
+    assert_ne!(lines(&s1.join("eval.csv"))[3], lines(&s2.join("eval.csv"))[3]);
+}
+
 #[test]
 fn bad_seed_requests_are_refused_by_name() {
     let tmp = tempfile::tempdir().unwrap();
@@ -145,9 +165,9 @@ fn bad_seed_requests_are_refused_by_name() {
     let err = refusal(train(&["--seeds", "1,1"], &dir, 2000));
     assert!(err.contains("seed 1 twice"), "{err}");
     let mut cmd = train(&["--seeds", "1,2"], &dir, 2000);
-    cmd.args(["--set", "encoder.enabled=false"]);
+    cmd.args(["--set", "system.cuda_graphs=true"]);
     let err = refusal(cmd);
-    assert!(err.contains("encoder.enabled = false"), "{err}");
+    assert!(err.contains("system.cuda_graphs = true"), "{err}");
     let err = refusal(train(&["--seeds", "1,2", "--seed", "3"], &dir, 2000));
     assert!(err.contains("--seed"), "{err}");
     assert!(!dir.join("s1").exists(), "a refused group leaves no run behind");

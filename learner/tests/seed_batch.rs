@@ -174,6 +174,17 @@ fn the_stop_gradient_target_is_the_online_encoder() {
     batch_equals_singles(&cfg, &[11, 12], 3, 1e-4);
 }
 
+/// The paper's TD3 baseline (`encoder.enabled = false`): the critic and actor on the
+/// observations, no representation step, with n-step returns as the baseline's presets
+/// may use.
+#[test]
+fn plain_td3_seeds_train_like_agents_alone() {
+    let mut cfg = small_cfg();
+    cfg.encoder.enabled = false;
+    cfg.td3.n_step = 3;
+    batch_equals_singles(&cfg, &[17, 18, 19], 4, 1e-4);
+}
+
 /// `system.precision = "bf16"` in the batch: from the same agents, batches and draws
 /// the batched updates follow the float32 batch's to bf16's precision, are not its
 /// arithmetic (the products run in bf16), and every weight and moment stays float32.
@@ -227,7 +238,7 @@ fn a_bf16_batch_tracks_the_float32_batch() {
 fn unsupported_settings_and_mismatched_agents_are_refused_by_name() {
     let _guard = lock();
     let mut cfg = small_cfg();
-    cfg.encoder.enabled = false;
+    cfg.system.cuda_graphs = true;
     let mut agents: Vec<Agent> = [1, 2]
         .iter()
         .map(|&s| Agent::new(&with_seed(&cfg, s), &dims(), Device::Cpu).unwrap())
@@ -236,7 +247,7 @@ fn unsupported_settings_and_mismatched_agents_are_refused_by_name() {
         .err()
         .expect("refused")
         .to_string();
-    assert!(err.contains("encoder.enabled = false"), "{err}");
+    assert!(err.contains("system.cuda_graphs = true"), "{err}");
 
     let cfg = small_cfg();
     let mut other = cfg.clone();

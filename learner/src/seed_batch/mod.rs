@@ -21,8 +21,9 @@
 //! update's structure (sizes, n-step, gamma, signs, FSQ on or off, AdamW weight decay,
 //! the critic target's rate, `td3.actor_q`, critic ensembles larger than the subset
 //! drawn for each use, the stop-gradient target, the reward and projection heads,
-//! precision). Refused with an error naming the setting: no representation learning,
-//! CUDA graphs.
+//! precision) and plain TD3 without representation learning (`encoder.enabled = false`,
+//! the paper's baseline: the encoder is the identity and step 1 does nothing). Refused
+//! with an error naming the setting: CUDA graphs.
 
 mod nets;
 mod update;
@@ -57,7 +58,8 @@ pub struct SeedBatch {
     /// Stacked stores by role, in [`ROLES`] order.
     stores: Vec<nn::VarStore>,
     nets: update::Nets,
-    rep_opt: Adam,
+    /// `None` without representation learning.
+    rep_opt: Option<Adam>,
     critic_opt: Adam,
     actor_opt: Adam,
     /// `gamma_rep^h`, `[H]`.
@@ -67,17 +69,11 @@ pub struct SeedBatch {
 
 /// Why `cfg` cannot be trained as a seed batch (`None`: it can).
 pub fn unsupported(cfg: &Config) -> Option<String> {
-    let e = &cfg.encoder;
-    let why = if !e.enabled {
-        "encoder.enabled = false (plain TD3)"
-    } else if cfg.system.cuda_graphs {
-        "system.cuda_graphs = true"
-    } else {
-        return None;
-    };
-    Some(format!(
-        "several seeds in one learner do not support {why} yet; train those seeds one by one"
-    ))
+    cfg.system.cuda_graphs.then(|| {
+        "several seeds in one learner do not support system.cuda_graphs = true yet; \
+         train them with `--set system.cuda_graphs=false`, or those seeds one by one"
+            .to_string()
+    })
 }
 
 impl SeedBatch {
@@ -115,7 +111,7 @@ impl SeedBatch {
         let nets = update::Nets::new(&cfg, &dims, &stores, fsq, device);
         let e = &cfg.encoder;
         let mut me = Self {
-            rep_opt: Adam::new(&stores[0], e.lr, e.weight_decay),
+            rep_opt: e.enabled.then(|| Adam::new(&stores[0], e.lr, e.weight_decay)),
             actor_opt: Adam::new(&stores[2], cfg.td3.lr, 0.0),
             critic_opt: Adam::new(&stores[4], cfg.td3.lr, 0.0),
             rep_weights: Tensor::from_slice(
@@ -174,7 +170,7 @@ impl SeedBatch {
 
     fn optimiser(&self, role: &str) -> &Adam {
         match role {
-            "rep" => &self.rep_opt,
+            "rep" => self.rep_opt.as_ref().expect("an agent with a representation optimiser"),
             "critic" => &self.critic_opt,
             _ => &self.actor_opt,
         }
@@ -198,7 +194,9 @@ impl SeedBatch {
                 stacked.insert(name.clone(), Tensor::stack(&members, 0));
             }
             let opt = match role {
-                "rep" => &mut self.rep_opt,
+                "rep" => self.rep_opt.as_mut().ok_or_else(|| {
+                    bad("an agent has a representation optimiser the batch lacks".into())
+                })?,
                 "critic" => &mut self.critic_opt,
                 _ => &mut self.actor_opt,
             };

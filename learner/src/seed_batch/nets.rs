@@ -132,9 +132,11 @@ impl Mlp {
     }
 }
 
-/// The encoder `z = f(e(o))` per seed: `[S, N, obs] -> [S, N, latent]`.
+/// The encoder `z = f(e(o))` per seed: `[S, N, obs] -> [S, N, latent]`; the identity
+/// without representation learning (plain TD3 on observations, as one agent's).
 pub struct Encoder {
-    pub mlp: Mlp,
+    /// `None` with `encoder.enabled = false`.
+    pub mlp: Option<Mlp>,
     pub fsq: Option<Fsq>,
 }
 
@@ -148,7 +150,10 @@ impl Encoder {
     }
 
     pub fn forward(&self, obs: &Tensor) -> Tensor {
-        self.quantize(&self.mlp.forward(obs))
+        match &self.mlp {
+            Some(m) => self.quantize(&m.forward(obs)),
+            None => obs.shallow_clone(),
+        }
     }
 }
 

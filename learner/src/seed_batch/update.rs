@@ -15,8 +15,11 @@ use crate::replay::Batch;
 
 /// The stacked networks, read from the stacked stores (online, then targets).
 pub(super) struct Nets {
+    /// The identity without representation learning.
     encoder: Encoder,
-    dynamics: Mlp,
+    /// `None` without representation learning (`encoder.enabled = false`), as are the
+    /// heads.
+    dynamics: Option<Mlp>,
     /// The reward head `[z, a] -> r` (`encoder.reward_head`).
     reward_head: Option<Mlp>,
     /// The projection head and its EMA copy (`encoder.projection_head`, Fig. 9).
@@ -45,6 +48,8 @@ impl Nets {
         );
         let v: Vec<Vars> = stores.iter().map(Vars::of).collect();
         let e = &cfg.encoder;
+        let rep = e.enabled;
+        let mlp = |v: &Vars, p: &str, hidden: usize| rep.then(|| Mlp::new(v, p, hidden));
         let low = Tensor::from_slice(&dims.action_low).to_device(device);
         let high = Tensor::from_slice(&dims.action_high).to_device(device);
         let actor = |v: &Vars| Actor {
@@ -55,18 +60,16 @@ impl Nets {
             high: high.shallow_clone(),
         };
         Self {
-            encoder: Encoder { mlp: Mlp::new(&v[0], "encoder", enc_h), fsq: fsq.clone() },
-            dynamics: Mlp::new(&v[0], "dynamics", dyn_h),
-            target_encoder: Encoder { mlp: Mlp::new(&v[1], "encoder", enc_h), fsq },
+            encoder: Encoder { mlp: mlp(&v[0], "encoder", enc_h), fsq: fsq.clone() },
+            dynamics: mlp(&v[0], "dynamics", dyn_h),
+            target_encoder: Encoder { mlp: mlp(&v[1], "encoder", enc_h), fsq },
             actor: actor(&v[2]),
             target_actor: actor(&v[3]),
             critic: Critic::new(&v[4], "critic", mlp_h),
             target_critic: Critic::new(&v[5], "critic", mlp_h),
-            reward_head: e
-                .reward_head
-                .then(|| Mlp::new(&v[0], "reward_head", cfg.encoder.dynamics_mlp_dims.len())),
-            projection: e.projection_head.then(|| Mlp::new(&v[0], "projection", mlp_h)),
-            target_projection: e.projection_head.then(|| Mlp::new(&v[1], "projection", mlp_h)),
+            reward_head: e.reward_head.then(|| mlp(&v[0], "reward_head", dyn_h)).flatten(),
+            projection: e.projection_head.then(|| mlp(&v[0], "projection", mlp_h)).flatten(),
+            target_projection: e.projection_head.then(|| mlp(&v[1], "projection", mlp_h)).flatten(),
         }
     }
 }
@@ -177,15 +180,25 @@ impl SeedBatch {
         self.updates += 1;
         let (e, q) = (self.cfg.encoder.clone(), self.cfg.td3.clone());
 
-        // 1. Representation, Eq. (5), per seed.
-        let (rep_loss, rep_cos) = self.rep_loss(batch);
-        self.rep_opt.zero_grad();
-        rep_loss.sum(Kind::Float).backward();
-        let rep_gn = clip_grad_norm_per_seed(self.rep_opt.params(), e.grad_clip);
-        self.rep_opt.step();
-        if e.target == TargetEncoder::Ema {
-            polyak(&self.stores[1], &self.stores[0], e.tau);
-        }
+        // 1. Representation, Eq. (5), per seed (zeros without representation learning,
+        // as one agent's statistics).
+        let rep = self.rep_opt.is_some().then(|| self.rep_loss(batch));
+        let (rep_loss, rep_cos, rep_gn) = match (rep, self.rep_opt.as_mut()) {
+            (Some((loss, cos)), Some(opt)) => {
+                opt.zero_grad();
+                loss.sum(Kind::Float).backward();
+                let gn = clip_grad_norm_per_seed(opt.params(), e.grad_clip);
+                opt.step();
+                if e.target == TargetEncoder::Ema {
+                    polyak(&self.stores[1], &self.stores[0], e.tau);
+                }
+                (loss, cos, gn)
+            }
+            _ => {
+                let zero = || Tensor::zeros([self.seeds as i64], (Kind::Float, self.device));
+                (zero(), zero(), zero())
+            }
+        };
 
         // 2. Critic, Eq. (6), on latents of the updated online encoder (no gradient).
         let (z, z_boot) = self.td_latents(batch);
@@ -255,6 +268,7 @@ impl SeedBatch {
     /// `z_{h+1} = f(z_h + d(z_h, a_h))` against one target-encoder pass over `o_1..o_H`.
     fn rep_loss(&self, batch: &Batch) -> (Tensor, Tensor) {
         let n = &self.nets;
+        let dynamics = n.dynamics.as_ref().expect("representation learning has dynamics");
         let h = self.cfg.encoder.horizon as i64;
         let sz = batch.obs.size();
         let (s, b, od) = (sz[0], sz[1], sz[3]);
@@ -275,7 +289,7 @@ impl SeedBatch {
         for i in 0..h {
             inputs.push(z.shallow_clone());
             let x = Tensor::cat(&[&z, &batch.action.select(2, i)], -1);
-            z = n.encoder.quantize(&(&z + n.dynamics.forward(&x)));
+            z = n.encoder.quantize(&(&z + dynamics.forward(&x)));
             preds.push(z.shallow_clone());
         }
         let pred = Tensor::stack(&preds, 2); // [S, B, H, D]
