@@ -389,15 +389,17 @@ impl CriticEnsemble {
     /// All critics at once: `[B, latent], [B, act] -> [E, B]`. The first layer takes
     /// `z` and `a` apart ([`EnsembleLinear::forward_split`]), so no gradient is computed
     /// for `z` when it does not need one.
+    ///
+    /// The output layer runs in float32 under bf16 as well ([`critic_output_fp32`]).
     pub fn forward(&self, z: &Tensor, a: &Tensor) -> Tensor {
         let Some((first, rest)) = self.hidden.split_first() else {
-            return self.out.forward_split(z, a).squeeze_dim(-1);
+            return critic_output_fp32(|| self.out.forward_split(z, a)).squeeze_dim(-1);
         };
         let mut h = first.norm_mish(first.linear.forward_split_native(z, a));
         for b in rest {
             h = b.forward(&h);
         }
-        self.out.forward(&h).squeeze_dim(-1)
+        critic_output_fp32(|| self.out.forward(&h.to_kind(Kind::Float))).squeeze_dim(-1)
     }
 
     /// Critic `k` alone: `[B, latent], [B, act] -> [B]` (the reference path).
@@ -406,8 +408,18 @@ impl CriticEnsemble {
         for b in &self.hidden {
             h = b.forward_member(k, &h);
         }
-        self.out.forward_member(k, &h).squeeze_dim(-1)
+        critic_output_fp32(|| self.out.forward_member(k, &h.to_kind(Kind::Float))).squeeze_dim(-1)
     }
+}
+
+/// Runs a critic's output layer in float32 whatever the compute kind. A bf16 result has 8
+/// significant bits, so a value Q is rounded to a step of `2^(floor(log2 Q) - 7)`: 0.5 for
+/// Q in [64, 128) and 1.0 in [128, 256). Walker-walk's Q grows past 100 within 100k env
+/// steps while its TD errors are about 0.5-0.9 (RMS), so in bf16 the rounding of Q and
+/// of the target's Q would be a large part of every TD error. The layer has one output
+/// per critic, so float32 costs nothing measurable; the hidden layers stay in bf16.
+pub fn critic_output_fp32(f: impl FnOnce() -> Tensor) -> Tensor {
+    precision::scope(precision::Compute::Fp32, f)
 }
 
 /// What an actor process runs: the encoder and the actor. Parameters live under
@@ -492,6 +504,33 @@ mod tests {
             let one = q.forward_member(k, &z, &a);
             let d = f64::try_from((all.get(k) - one).abs().max()).unwrap();
             assert!(d < 1e-5, "member {k}: {d}");
+        }
+    }
+
+    /// Under bf16 the critics' values near 100 keep float32's absolute precision (a bf16
+    /// output would round them to steps of 0.5), while the hidden layers still run in bf16
+    /// (the values are not float32's exactly). Both the batched and the reference path.
+    #[test]
+    fn bf16_critics_keep_large_values_to_float32_precision() {
+        use crate::precision::{scope, Compute};
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let q = CriticEnsemble::new(&(vs.root() / "critic"), &cfg(), 10, 3);
+        tch::no_grad(|| {
+            let mut b = q.out.bias.shallow_clone();
+            let _ = b.fill_(100.0);
+        });
+        let z = Tensor::randn([256, 10], (Kind::Float, tch::Device::Cpu));
+        let a = Tensor::randn([256, 3], (Kind::Float, tch::Device::Cpu));
+        let gap = |x: &Tensor, y: &Tensor| f64::try_from((x - y).abs().max()).unwrap();
+        let full = q.forward(&z, &a);
+        let half = scope(Compute::Bf16, || q.forward(&z, &a));
+        assert_eq!(half.kind(), Kind::Float);
+        let d = gap(&half, &full);
+        assert!(d > 0.0 && d < 0.05, "bf16 critics differ from float32 by {d}");
+        for k in 0..2 {
+            let one = scope(Compute::Bf16, || q.forward_member(k, &z, &a));
+            let d = gap(&one, &full.get(k));
+            assert!(d > 0.0 && d < 0.05, "bf16 critic {k} differs from float32 by {d}");
         }
     }
 }

@@ -13,7 +13,7 @@ use tch::{Kind, Tensor};
 
 use iqrl_common::fsq::Fsq;
 use iqrl_common::fused;
-use iqrl_common::nets::LN_EPS;
+use iqrl_common::nets::{critic_output_fp32, LN_EPS};
 use iqrl_common::precision;
 
 /// A store holding every variable of `stores` (all built by the same code, so with the
@@ -221,10 +221,17 @@ impl Critic {
         for l in &self.layers {
             let (i, o) = (l.weight.size()[2], l.weight.size()[3]);
             let flat = |t: &Tensor| t.reshape([s * e, 1, o]);
-            let y = precision::baddbmm_native(&flat(&l.bias), &h, &l.weight.reshape([s * e, i, o]));
+            let w = l.weight.reshape([s * e, i, o]);
             h = match &l.norm {
-                Some((nw, nb)) => norm_mish(y, &flat(nw), &flat(nb)),
-                None => y.to_kind(Kind::Float),
+                Some((nw, nb)) => norm_mish(
+                    precision::baddbmm_native(&flat(&l.bias), &h, &w),
+                    &flat(nw),
+                    &flat(nb),
+                ),
+                // In float32 under bf16 too, as one agent's (`critic_output_fp32`).
+                None => critic_output_fp32(|| {
+                    precision::baddbmm(&flat(&l.bias), &h.to_kind(Kind::Float), &w)
+                }),
             };
         }
         h.view([s, e, b])
