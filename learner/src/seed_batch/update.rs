@@ -67,9 +67,10 @@ impl Nets {
             target_actor: actor(&v[3]),
             critic: Critic::new(&v[4], "critic", mlp_h),
             target_critic: Critic::new(&v[5], "critic", mlp_h),
-            reward_head: e.reward_head.then(|| mlp(&v[0], "reward_head", dyn_h)).flatten(),
-            projection: e.projection_head.then(|| mlp(&v[0], "projection", mlp_h)).flatten(),
-            target_projection: e.projection_head.then(|| mlp(&v[1], "projection", mlp_h)).flatten(),
+            reward_head: (rep && e.reward_head).then(|| Mlp::new(&v[0], "reward_head", dyn_h)),
+            projection: (rep && e.projection_head).then(|| Mlp::new(&v[0], "projection", mlp_h)),
+            target_projection: (rep && e.projection_head)
+                .then(|| Mlp::new(&v[1], "projection", mlp_h)),
         }
     }
 }
