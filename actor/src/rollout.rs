@@ -76,6 +76,8 @@ struct Policy {
     /// Inference in bf16 only where this machine resolves `auto` to it (whatever the
     /// learner's `system.precision`, unless that is fp32): it pays only with fast units.
     compute: iqrl_common::precision::Compute,
+    /// Whether inference runs the CPU kernels (`system.fused_kernels`, as the learner).
+    kernels: bool,
 }
 
 impl Policy {
@@ -94,7 +96,17 @@ impl Policy {
             Precision::Fp32 => Compute::Fp32,
             Precision::Bf16 | Precision::Auto => resolve(Precision::Auto, tch::Device::Cpu).0,
         };
-        Self { vs, net, version: 0, version_env_step: 0, is_final: false, loaded: 0, compute }
+        let kernels = cfg.system.fused_kernels.resolve(compute);
+        Self {
+            vs,
+            net,
+            version: 0,
+            version_env_step: 0,
+            is_final: false,
+            loaded: 0,
+            compute,
+            kernels,
+        }
     }
 
     /// Loads the newest weights if there are newer ones; returns the version in use.
@@ -115,7 +127,9 @@ impl Policy {
 
     fn act(&self, obs: &[f32], k: usize, noise_std: f64) -> Result<Vec<f32>> {
         let t = tch::Tensor::from_slice(obs).reshape([k as i64, -1]);
-        let a = iqrl_common::precision::scope(self.compute, || self.net.act(&t, noise_std));
+        let a = iqrl_common::fused::scope(self.kernels, || {
+            iqrl_common::precision::scope(self.compute, || self.net.act(&t, noise_std))
+        });
         let a = a.to_kind(tch::Kind::Float).reshape([-1]);
         Ok(Vec::<f32>::try_from(&a)?)
     }

@@ -11,8 +11,9 @@
 //! On CPU in float32 the whole of it, forward and the straight-through backward, is one
 //! kernel (`csrc/fsq.cpp`): composed from ATen ops it is seven passes whose per-channel
 //! constants broadcast over a last dimension of c entries, which does not vectorise.
-//! Everything else (CUDA, other kinds) takes [`Fsq::quantize_composed`], the reference
-//! the tests compare the kernel with.
+//! Everything else (CUDA, other kinds, and code outside a [`crate::fused::scope`] that
+//! turns the kernels on: `system.fused_kernels`) takes [`Fsq::quantize_composed`], the
+//! reference the tests compare the kernel with.
 
 use std::ffi::{c_char, CStr};
 
@@ -106,7 +107,8 @@ impl Fsq {
         let c = self.channels();
         let last = *shape.last().expect("FSQ input has at least one dimension");
         assert!(last % c == 0, "FSQ input's last dimension {last} is not a multiple of {c}");
-        if x.device() != Device::Cpu
+        if !crate::fused::enabled()
+            || x.device() != Device::Cpu
             || x.kind() != Kind::Float
             || self.half_l.device() != Device::Cpu
         {
@@ -192,6 +194,12 @@ impl Fsq {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fused;
+
+    /// [`Fsq::quantize`] with the kernels on.
+    fn kernel(f: &Fsq, x: &Tensor) -> Tensor {
+        fused::scope(true, || f.quantize(x))
+    }
 
     #[test]
     fn even_level_grid_is_the_reference_grid() {
@@ -210,7 +218,7 @@ mod tests {
     /// Codes of the kernel and the composed ops, and the inputs whose bound lies within
     /// 1e-5 of a rounding boundary (where tanh's last bits may round either way).
     fn codes_and_ties(f: &Fsq, x: &Tensor) -> (Tensor, Tensor, Tensor) {
-        let fused = f.quantize(x);
+        let fused = kernel(f, x);
         let composed = f.quantize_composed(x);
         let c = f.channels();
         let mut grouped = x.size();
@@ -261,12 +269,12 @@ mod tests {
             (&y * &g).sum(Kind::Float).backward();
             (y.detach(), leaf.grad())
         };
-        let (fused, dfused) = grad(Fsq::quantize);
+        let (fused, dfused) = grad(kernel);
         let (_, dcomposed) = grad(Fsq::quantize_composed);
         let err = (&dfused - &dcomposed).abs().max().double_value(&[]);
         assert!(err < 1e-5, "max |d fused - d composed| = {err:e}");
         // The gradient path gives the codes the no-gradient path gives.
-        let plain = tch::no_grad(|| f.quantize(&x));
+        let plain = tch::no_grad(|| kernel(&f, &x));
         assert!(!plain.requires_grad());
         assert!(fused.equal(&plain), "codes with and without a gradient differ");
     }
@@ -275,7 +283,7 @@ mod tests {
     fn kinds_the_kernel_does_not_take_use_the_composed_ops() {
         let f = Fsq::new(&[8, 8], Device::Cpu);
         let x = (Tensor::randn([16, 64], (Kind::Float, Device::Cpu)) * 2.0).to_kind(Kind::Double);
-        assert!(f.quantize(&x).equal(&f.quantize_composed(&x)));
+        assert!(kernel(&f, &x).equal(&f.quantize_composed(&x)));
     }
 
     #[test]

@@ -12,8 +12,18 @@
 //! A bf16 `h` (a linear layer's bf16 product under `system.precision = "bf16"`) gives a
 //! bf16 output, ready for the next product: the kernel reads and writes bf16 and computes
 //! in float32, which is what the composed path computes between its two casts.
+//!
+//! Whether the kernels run is `system.fused_kernels` ([`FusedKernels`]), a per-thread
+//! setting like [`crate::precision::scope`]: [`scope`] turns them on for a closure (the
+//! learner's update), and code outside a scope takes the composed ops. The FSQ kernel
+//! ([`crate::fsq::Fsq::quantize`]) follows the same setting. The default, `auto`, runs
+//! them under bf16 only: float32 runs take the composed ops, the path that produced the
+//! float32 learning figures (BENCHMARKS.md, "Float32 with and without the kernels").
 
+use std::cell::Cell;
 use std::ffi::{c_char, CStr};
+
+use serde::{Deserialize, Serialize};
 
 use tch::{Device, Kind, Tensor};
 
@@ -28,12 +38,63 @@ unsafe extern "C" {
     ) -> *mut torch_sys::C_tensor;
 }
 
+/// `system.fused_kernels`: whether the CPU kernels (this module's LayerNorm/Mish block
+/// and FSQ's kernel) replace the composed ATen ops in the learner's update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FusedKernels {
+    /// On when the update computes in bf16, off in float32.
+    #[default]
+    Auto,
+    /// Always (on CPU tensors of the kinds they take).
+    On,
+    /// Never: the composed ATen ops.
+    Off,
+}
+
+impl FusedKernels {
+    /// Whether the kernels run for an update whose linear layers compute in `c`.
+    pub fn resolve(self, c: crate::precision::Compute) -> bool {
+        match self {
+            FusedKernels::Auto => c == crate::precision::Compute::Bf16,
+            FusedKernels::On => true,
+            FusedKernels::Off => false,
+        }
+    }
+}
+
+thread_local! {
+    static ENABLED: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with the kernels of this thread on or off; the previous setting is restored
+/// afterwards (also when `f` panics).
+pub fn scope<T>(on: bool, f: impl FnOnce() -> T) -> T {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            ENABLED.with(|k| k.set(self.0));
+        }
+    }
+    let _restore = Restore(ENABLED.with(|k| k.replace(on)));
+    f()
+}
+
+/// Whether the kernels are on for the current thread.
+pub fn enabled() -> bool {
+    ENABLED.with(|k| k.get())
+}
+
 /// `mish(layer_norm(h) * w + b)` over the last dimension `C`. `h [.., C]`; `w` and `b`
 /// either `[C]` (one affine for every row) or `[G, 1, C]` with `h [G, .., C]` (each
 /// slice of the leading dimension its own affine: ensemble members, seeds).
 /// Differentiable in `h`, `w` and `b`. The output has `h`'s kind on the fused path
-/// (float32 or bf16), float32 on the composed one.
+/// (float32 or bf16, inside a [`scope`] that turns the kernels on), float32 on the
+/// composed one.
 pub fn norm_mish(h: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Tensor {
+    if !enabled() {
+        return norm_mish_composed(&h.to_kind(Kind::Float), w, b, eps);
+    }
     let cpu = [h, w, b].iter().all(|t| t.device() == Device::Cpu);
     let kinds = matches!(h.kind(), Kind::Float | Kind::BFloat16)
         && w.kind() == Kind::Float
@@ -56,9 +117,15 @@ pub fn norm_mish(h: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Tensor {
     }
 }
 
-/// The same block from ATen ops: `layer_norm` without affine, then `* w + b`, then Mish.
+/// The same block from ATen ops: `layer_norm` (with the affine when it is one `[C]` row,
+/// as `nn::LayerNorm` computes it; else without, then `* w + b`), then Mish. These are
+/// the ops the networks ran before the kernels, so a run with the kernels off computes
+/// what those runs computed.
 pub fn norm_mish_composed(h: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Tensor {
     let c = *h.size().last().expect("a layer output has a last dimension");
+    if w.dim() == 1 {
+        return h.layer_norm([c], Some(w), Some(b), eps, true).mish();
+    }
     let none: Option<&Tensor> = None;
     (h.layer_norm([c], none, none, eps, true) * w + b).mish()
 }
@@ -66,6 +133,12 @@ pub fn norm_mish_composed(h: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Tenso
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The kernel: [`norm_mish`] with the kernels on (the backward is the kernel's too,
+    /// chosen when the forward runs).
+    fn kernel(h: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Tensor {
+        scope(true, || norm_mish(h, w, b, eps))
+    }
 
     /// Forward and all three gradients of both paths on the same inputs, under the same
     /// non-uniform upstream gradient (so every term of the backward matters).
@@ -78,7 +151,7 @@ mod tests {
             (&y * &g).sum(Kind::Float).backward();
             (y.detach(), h.grad(), w.grad(), b.grad())
         };
-        let (f, c) = (run(norm_mish), run(norm_mish_composed));
+        let (f, c) = (run(kernel), run(norm_mish_composed));
         [(f.0, c.0), (f.1, c.1), (f.2, c.2), (f.3, c.3)]
     }
 
@@ -131,7 +204,7 @@ mod tests {
         let h = Tensor::randn([40, 64], (Kind::Float, Device::Cpu)).tr(); // [64, 40], strided
         let w = Tensor::randn([40], (Kind::Float, Device::Cpu));
         let b = Tensor::randn([40], (Kind::Float, Device::Cpu));
-        let f = tch::no_grad(|| norm_mish(&h, &w, &b, 1e-5));
+        let f = tch::no_grad(|| kernel(&h, &w, &b, 1e-5));
         assert_close("out", &f, &norm_mish_composed(&h, &w, &b, 1e-5), 1e-5);
     }
 
@@ -139,7 +212,7 @@ mod tests {
     fn a_mismatched_affine_is_refused_with_the_shapes() {
         let h = Tensor::zeros([4, 3, 8], (Kind::Float, Device::Cpu));
         let w = Tensor::ones([2, 1, 8], (Kind::Float, Device::Cpu));
-        let r = std::panic::catch_unwind(|| norm_mish(&h, &w, &w, 1e-5));
+        let r = std::panic::catch_unwind(|| kernel(&h, &w, &w, 1e-5));
         let msg =
             *r.expect_err("2 affine rows for a leading dim of 4").downcast::<String>().unwrap();
         assert!(msg.contains("leading dimension to be 2, it is 4"), "{msg}");
@@ -161,7 +234,7 @@ mod tests {
             (y.to_kind(Kind::Float) * g.to_kind(Kind::Float)).sum(Kind::Float).backward();
             (y.detach(), h.grad(), w.grad(), b.grad())
         };
-        let fused = run(&|h, w, b| norm_mish(h, w, b, 1e-5));
+        let fused = run(&|h, w, b| kernel(h, w, b, 1e-5));
         let composed = run(&|h, w, b| {
             norm_mish_composed(&h.to_kind(Kind::Float), w, b, 1e-5).to_kind(Kind::BFloat16)
         });
@@ -180,8 +253,42 @@ mod tests {
         let h = Tensor::randn([8, 16], (Kind::Half, Device::Cpu));
         let w = Tensor::ones([16], (Kind::Float, Device::Cpu));
         let b = Tensor::zeros([16], (Kind::Float, Device::Cpu));
-        let y = norm_mish(&h, &w, &b, 1e-5);
+        let y = kernel(&h, &w, &b, 1e-5);
         assert_eq!(y.kind(), Kind::Float);
         assert_close("out", &y, &norm_mish_composed(&h.to_kind(Kind::Float), &w, &b, 1e-5), 0.0);
+    }
+
+    #[test]
+    fn the_kernel_runs_only_where_a_scope_turns_it_on() {
+        // A bf16 h comes out bf16 from the kernel and float32 from the composed ops.
+        let h = Tensor::randn([4, 16], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
+        let w = Tensor::ones([16], (Kind::Float, Device::Cpu));
+        let b = Tensor::zeros([16], (Kind::Float, Device::Cpu));
+        assert!(!enabled(), "off by default");
+        assert_eq!(norm_mish(&h, &w, &b, 1e-5).kind(), Kind::Float);
+        assert_eq!(kernel(&h, &w, &b, 1e-5).kind(), Kind::BFloat16);
+        assert!(!enabled(), "the scope restores the setting");
+        let off = scope(true, || scope(false, || norm_mish(&h, &w, &b, 1e-5)));
+        assert_eq!(off.kind(), Kind::Float);
+    }
+
+    #[test]
+    fn the_composed_ops_with_one_affine_row_are_the_layer_norm_module() {
+        // What `nn::LayerNorm` then `.mish()` computed before the kernels: bit for bit.
+        tch::manual_seed(6);
+        let h = Tensor::randn([50, 64], (Kind::Float, Device::Cpu));
+        let w = Tensor::rand([64], (Kind::Float, Device::Cpu));
+        let b = Tensor::randn([64], (Kind::Float, Device::Cpu));
+        let module = h.layer_norm([64], Some(&w), Some(&b), 1e-5, true).mish();
+        assert!(norm_mish(&h, &w, &b, 1e-5).equal(&module));
+    }
+
+    #[test]
+    fn auto_runs_the_kernels_under_bf16_only() {
+        use crate::precision::Compute;
+        assert!(FusedKernels::Auto.resolve(Compute::Bf16));
+        assert!(!FusedKernels::Auto.resolve(Compute::Fp32));
+        assert!(FusedKernels::On.resolve(Compute::Fp32));
+        assert!(!FusedKernels::Off.resolve(Compute::Bf16));
     }
 }

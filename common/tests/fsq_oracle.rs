@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use iqrl_common::fsq::Fsq;
+use iqrl_common::fused;
 use tch::{Device, Kind, Tensor};
 
 fn python() -> PathBuf {
@@ -55,11 +56,15 @@ fn check_levels(levels: &[i64], seed: i64) {
     let want_idx = read_i64(&oi);
 
     let f = Fsq::new(levels, Device::Cpu);
-    let codes: Vec<f32> = Vec::try_from(f.quantize(&x).flatten(0, -1)).unwrap();
-    let idx: Vec<i64> = Vec::try_from(f.indices(&f.quantize(&x)).flatten(0, -1)).unwrap();
-    assert_eq!(codes.len(), want_codes.len());
-    assert_eq!(codes, want_codes, "codes differ from the oracle for levels {levels:?}");
-    assert_eq!(idx, want_idx, "indices differ from the oracle for levels {levels:?}");
+    // Both paths: the composed ops and the CPU kernel (`system.fused_kernels`).
+    for kernel in [false, true] {
+        let q = fused::scope(kernel, || f.quantize(&x));
+        let codes: Vec<f32> = Vec::try_from(q.flatten(0, -1)).unwrap();
+        let idx: Vec<i64> = Vec::try_from(f.indices(&q).flatten(0, -1)).unwrap();
+        assert_eq!(codes.len(), want_codes.len());
+        assert_eq!(codes, want_codes, "codes differ, levels {levels:?}, kernel {kernel}");
+        assert_eq!(idx, want_idx, "indices differ, levels {levels:?}, kernel {kernel}");
+    }
     // Every level of every channel is used (the inputs cover the range), so the test
     // compares the whole grid, not only its middle.
     let levels_used = f.level_indices(&f.quantize(&x));

@@ -6,7 +6,9 @@
 
 mod support;
 
-use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, Init, LossSign, Precision};
+use iqrl_common::config::{
+    ActorQ, Config, CriticTargetUpdate, FusedKernels, Init, LossSign, Precision,
+};
 use iqrl_common::precision::Compute;
 use iqrl_learner::agent::{polyak, Agent};
 use iqrl_learner::diagnostics::latent_diagnostics;
@@ -159,6 +161,51 @@ fn bf16_updates_track_float32(device: Device) {
             assert_eq!(t.kind(), Kind::Float, "{role} {n}");
         }
     }
+}
+
+/// `system.fused_kernels`: the CPU kernels (LayerNorm/Mish and FSQ) give the composed
+/// ops' updates to float tolerance, and they really run (the weights are not bit for bit
+/// the composed ones). `auto` turns them on under bf16 only.
+#[test]
+fn fused_kernels_update_like_the_composed_ops() {
+    let _guard = lock();
+    let mut cfg = small_cfg();
+    let r = replay(&cfg);
+    assert!(!Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "auto, fp32");
+    cfg.system.fused_kernels = FusedKernels::Off;
+    let mut composed = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    cfg.system.fused_kernels = FusedKernels::On;
+    let mut kernels = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
+    assert!(kernels.fused_kernels() && !composed.fused_kernels());
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for step in 0..4 {
+        let host = r.sample(cfg.td3.batch_size, cfg.td3.n_step, cfg.td3.gamma, &mut rng).unwrap();
+        let batch = host.to_device(Device::Cpu, 7, 3);
+        tch::manual_seed(100 + step);
+        let a = values(&composed.update_on(&batch));
+        tch::manual_seed(100 + step);
+        let b = values(&kernels.update_on(&batch));
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            if x.is_nan() && y.is_nan() {
+                continue;
+            }
+            let tol = 1e-4 * (1.0 + x.abs().max(y.abs()));
+            assert!((x - y).abs() <= tol, "update {step}: {name} composed {x} vs kernels {y}");
+        }
+    }
+    let mut differs = false;
+    for ((role, a), (_, b)) in composed.stores().into_iter().zip(kernels.stores()) {
+        let b = b.variables();
+        for (n, x) in a.variables() {
+            let d = f64::try_from((&x - &b[&n]).abs().max()).unwrap();
+            assert!(d < 1e-4, "{role} {n}: composed and kernel weights differ by {d}");
+            differs |= d > 0.0;
+        }
+    }
+    assert!(differs, "bit-identical weights: the kernels did not run");
+    cfg.system.fused_kernels = FusedKernels::Auto;
+    cfg.system.precision = Precision::Bf16;
+    assert!(Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "auto, bf16");
 }
 
 #[test]

@@ -12,6 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::fused::FusedKernels;
 pub use crate::precision::Precision;
 pub use resolve::Override;
 
@@ -279,6 +280,12 @@ pub struct SystemConfig {
     /// The learner's update uses it; actors use bf16 for inference only where their own
     /// hardware resolves `auto` to bf16.
     pub precision: Precision,
+    /// Whether the learner's update runs the CPU kernels for LayerNorm/affine/Mish and
+    /// FSQ (one pass each way instead of the composed ATen ops): "auto" (default: under
+    /// bf16 only), "on" or "off". Float32 runs at "auto" compute what the float32
+    /// learning figures were made with; the kernels' effect on learning in float32 is
+    /// being measured (BENCHMARKS.md, "Float32 with and without the kernels").
+    pub fused_kernels: FusedKernels,
 }
 
 /// `[distributed]`: how the learner service and its actors exchange data. The learner
@@ -463,6 +470,7 @@ impl Default for SystemConfig {
             cuda_graphs: false,
             replay_sampling: ReplaySampling::Auto,
             precision: Precision::Fp32,
+            fused_kernels: FusedKernels::Auto,
         }
     }
 }

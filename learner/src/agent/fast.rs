@@ -2,7 +2,7 @@
 //! encoder pass for both TD latents, the critic ensemble as one batched module, the
 //! critics out of autograd in the actor step, and no host-device synchronisation.
 
-use iqrl_common::precision;
+use iqrl_common::{fused, precision};
 use tch::nn::Module;
 use tch::{Kind, Tensor};
 
@@ -15,14 +15,18 @@ impl Agent {
     /// One update on `batch`.
     pub fn update_on(&mut self, batch: &Batch) -> UpdateStats {
         let actor_step = self.next_update_steps_actor();
-        precision::scope(self.compute, || self.fast_update(batch, actor_step))
+        fused::scope(self.kernels, || {
+            precision::scope(self.compute, || self.fast_update(batch, actor_step))
+        })
     }
 
     /// `(L_rep, mean cosine)` of Eq. (5) on `batch` with the current weights, no step;
     /// `None` without representation learning.
     pub fn representation_loss(&self, batch: &Batch) -> Option<(Tensor, Tensor)> {
         let rep = self.online.rep.as_ref()?;
-        Some(precision::scope(self.compute, || self.rep_loss_fast(rep, batch)))
+        Some(fused::scope(self.kernels, || {
+            precision::scope(self.compute, || self.rep_loss_fast(rep, batch))
+        }))
     }
 
     /// The update; `actor_step` says whether this is an actor update (the CUDA graphs

@@ -41,6 +41,7 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 use iqrl_common::config::{ActorQ, Config, ReplaySampling, TargetEncoder};
+use iqrl_common::fused;
 use iqrl_common::nets::{Actor, CriticEnsemble, Dynamics, Encoder, LayerInit, Mlp};
 use iqrl_common::precision::{self, Compute};
 use iqrl_common::weights;
@@ -144,6 +145,8 @@ pub struct Agent {
     device_replay: Option<DeviceReplay>,
     /// What the linear layers compute in (`system.precision` resolved for `device`).
     compute: Compute,
+    /// Whether the update runs the CPU kernels (`system.fused_kernels`).
+    kernels: bool,
 }
 
 /// The projection head of the ablation (paper Fig. 9) as the authors' code builds it:
@@ -240,7 +243,8 @@ impl Agent {
         };
         let w: Vec<f32> = (0..e.horizon).map(|h| e.gamma_rep.powi(h as i32) as f32).collect();
         let (compute, why) = precision::resolve(cfg.system.precision, device);
-        tracing::info!(precision = compute.name(), reason = %why, "learner precision");
+        let kernels = cfg.system.fused_kernels.resolve(compute);
+        tracing::info!(precision = compute.name(), reason = %why, kernels, "learner precision");
         Ok(Self {
             cfg: cfg.clone(),
             dims: dims.clone(),
@@ -254,12 +258,18 @@ impl Agent {
             graphs: graphed::Graphs::default(),
             device_replay: None,
             compute,
+            kernels,
         })
     }
 
     /// What the linear layers of the update and of acting compute in.
     pub fn compute(&self) -> Compute {
         self.compute
+    }
+
+    /// Whether the update runs the fused CPU kernels (`system.fused_kernels`).
+    pub fn fused_kernels(&self) -> bool {
+        self.kernels
     }
 
     /// The run configuration.
@@ -296,10 +306,12 @@ impl Agent {
     /// [`iqrl_common::nets::ActingPolicy::act`].
     pub fn act_tensor(&self, obs: &Tensor, noise_std: f64) -> Tensor {
         let net = &self.online;
-        precision::scope(self.compute, || {
-            tch::no_grad(|| {
-                let z = net.encoder.forward(&obs.to_device(self.device).to_kind(Kind::Float));
-                net.actor.explore(&net.actor.forward(&z), noise_std)
+        fused::scope(self.kernels, || {
+            precision::scope(self.compute, || {
+                tch::no_grad(|| {
+                    let z = net.encoder.forward(&obs.to_device(self.device).to_kind(Kind::Float));
+                    net.actor.explore(&net.actor.forward(&z), noise_std)
+                })
             })
         })
     }

@@ -55,6 +55,8 @@ pub struct SeedBatch {
     seeds: usize,
     device: Device,
     compute: Compute,
+    /// Whether the update runs the CPU kernels (`system.fused_kernels`).
+    kernels: bool,
     /// Stacked stores by role, in [`ROLES`] order.
     stores: Vec<nn::VarStore>,
     nets: update::Nets,
@@ -107,6 +109,7 @@ impl SeedBatch {
                 vs
             })
             .collect();
+        let compute = precision::resolve(cfg.system.precision, device).0;
         let fsq = cfg.encoder.quantize.then(|| Fsq::new(&cfg.encoder.fsq_levels, device));
         let nets = update::Nets::new(&cfg, &dims, &stores, fsq, device);
         let e = &cfg.encoder;
@@ -118,7 +121,8 @@ impl SeedBatch {
                 &(0..e.horizon).map(|h| e.gamma_rep.powi(h as i32) as f32).collect::<Vec<_>>(),
             )
             .to_device(device),
-            compute: precision::resolve(cfg.system.precision, device).0,
+            compute,
+            kernels: cfg.system.fused_kernels.resolve(compute),
             seeds: agents.len(),
             cfg,
             device,
