@@ -16,9 +16,10 @@
 //! Whether the kernels run is `system.fused_kernels` ([`FusedKernels`]), a per-thread
 //! setting like [`crate::precision::scope`]: [`scope`] turns them on for a closure (the
 //! learner's update), and code outside a scope takes the composed ops. The FSQ kernel
-//! ([`crate::fsq::Fsq::quantize`]) follows the same setting. The default, `auto`, runs
-//! them under bf16 only: float32 runs take the composed ops, the path that produced the
-//! float32 learning figures (BENCHMARKS.md, "Float32 with and without the kernels").
+//! ([`crate::fsq::Fsq::quantize`]) follows the same setting. The default, `off`, takes
+//! the composed ops in either precision (the path that produced the float32 learning
+//! figures, and the one without the mid-run lag of BENCHMARKS.md, "The kernels behind a
+//! switch"); `auto` runs them under bf16 only, `on` always.
 
 use std::cell::Cell;
 use std::ffi::{c_char, CStr};
@@ -44,11 +45,14 @@ unsafe extern "C" {
 #[serde(rename_all = "snake_case")]
 pub enum FusedKernels {
     /// On when the update computes in bf16, off in float32.
-    #[default]
     Auto,
     /// Always (on CPU tensors of the kinds they take).
     On,
-    /// Never: the composed ATen ops.
+    /// Never: the composed ATen ops. The default, because walker-walk runs with the
+    /// kernels have learned more slowly in the middle of the budget than runs without
+    /// them, in either precision, for a cause not yet found (BENCHMARKS.md, "The kernels
+    /// behind a switch").
+    #[default]
     Off,
 }
 

@@ -165,13 +165,17 @@ fn bf16_updates_track_float32(device: Device) {
 
 /// `system.fused_kernels`: the CPU kernels (LayerNorm/Mish and FSQ) give the composed
 /// ops' updates to float tolerance, and they really run (the weights are not bit for bit
-/// the composed ones). `auto` turns them on under bf16 only.
+/// the composed ones). They are off by default in either precision; `auto` turns them on
+/// under bf16 only.
 #[test]
 fn fused_kernels_update_like_the_composed_ops() {
     let _guard = lock();
     let mut cfg = small_cfg();
     let r = replay(&cfg);
-    assert!(!Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "auto, fp32");
+    assert!(!Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "default, fp32");
+    cfg.system.precision = Precision::Bf16;
+    assert!(!Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "default, bf16");
+    cfg.system.precision = Precision::Fp32;
     cfg.system.fused_kernels = FusedKernels::Off;
     let mut composed = Agent::new(&cfg, &dims(), Device::Cpu).unwrap();
     cfg.system.fused_kernels = FusedKernels::On;
@@ -204,6 +208,7 @@ fn fused_kernels_update_like_the_composed_ops() {
     }
     assert!(differs, "bit-identical weights: the kernels did not run");
     cfg.system.fused_kernels = FusedKernels::Auto;
+    assert!(!Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "auto, fp32");
     cfg.system.precision = Precision::Bf16;
     assert!(Agent::new(&cfg, &dims(), Device::Cpu).unwrap().fused_kernels(), "auto, bf16");
 }

@@ -280,11 +280,11 @@ pub struct SystemConfig {
     /// The learner's update uses it; actors use bf16 for inference only where their own
     /// hardware resolves `auto` to bf16.
     pub precision: Precision,
-    /// Whether the learner's update runs the CPU kernels for LayerNorm/affine/Mish and
-    /// FSQ (one pass each way instead of the composed ATen ops): "auto" (default: under
-    /// bf16 only), "on" or "off". Float32 runs at "auto" compute what the float32
-    /// learning figures were made with; the kernels' effect on learning in float32 is
-    /// being measured (BENCHMARKS.md, "Float32 with and without the kernels").
+    /// Whether the learner's update, and the actors' inference, run the CPU kernels for
+    /// LayerNorm/affine/Mish and FSQ (one pass each way instead of the composed ATen
+    /// ops): "off" (default), "auto" (under bf16 only: the speed of the bf16 figures) or
+    /// "on". Off by default because runs with the kernels have learned walker-walk more
+    /// slowly in the middle of the budget (BENCHMARKS.md, "The kernels behind a switch").
     pub fused_kernels: FusedKernels,
 }
 
@@ -470,7 +470,7 @@ impl Default for SystemConfig {
             cuda_graphs: false,
             replay_sampling: ReplaySampling::Auto,
             precision: Precision::Fp32,
-            fused_kernels: FusedKernels::Auto,
+            fused_kernels: FusedKernels::Off,
         }
     }
 }
