@@ -127,8 +127,8 @@ impl Policy {
 
     fn act(&self, obs: &[f32], k: usize, noise_std: f64) -> Result<Vec<f32>> {
         let t = tch::Tensor::from_slice(obs).reshape([k as i64, -1]);
-        let a = iqrl_common::fused::scope(self.kernels, || {
-            iqrl_common::precision::scope(self.compute, || self.net.act(&t, noise_std))
+        let a = iqrl_common::fused::compute_scope(self.compute, self.kernels, || {
+            self.net.act(&t, noise_std)
         });
         let a = a.to_kind(tch::Kind::Float).reshape([-1]);
         Ok(Vec::<f32>::try_from(&a)?)

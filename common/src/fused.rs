@@ -74,14 +74,13 @@ thread_local! {
 /// Runs `f` with the kernels of this thread on or off; the previous setting is restored
 /// afterwards (also when `f` panics).
 pub fn scope<T>(on: bool, f: impl FnOnce() -> T) -> T {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            ENABLED.with(|k| k.set(self.0));
-        }
-    }
-    let _restore = Restore(ENABLED.with(|k| k.replace(on)));
-    f()
+    crate::precision::set_within(&ENABLED, on, f)
+}
+
+/// Runs `f` with this thread's linear layers computing in `c` and the kernels `on` or
+/// off: the setting every update and every acting policy runs under.
+pub fn compute_scope<T>(c: crate::precision::Compute, on: bool, f: impl FnOnce() -> T) -> T {
+    scope(on, || crate::precision::scope(c, f))
 }
 
 /// Whether the kernels are on for the current thread.

@@ -68,13 +68,24 @@ thread_local! {
 /// Runs `f` with the linear layers of this thread computing in `c`; the previous setting
 /// is restored afterwards (also when `f` panics).
 pub fn scope<T>(c: Compute, f: impl FnOnce() -> T) -> T {
-    struct Restore(Compute);
-    impl Drop for Restore {
+    set_within(&COMPUTE, c, f)
+}
+
+/// Runs `f` with the thread-local `key` set to `v`, restoring the previous value
+/// afterwards (also when `f` panics): the mechanism of [`scope`] and of
+/// [`crate::fused::scope`].
+pub(crate) fn set_within<V: Copy + 'static, T>(
+    key: &'static std::thread::LocalKey<Cell<V>>,
+    v: V,
+    f: impl FnOnce() -> T,
+) -> T {
+    struct Restore<V: Copy + 'static>(&'static std::thread::LocalKey<Cell<V>>, V);
+    impl<V: Copy + 'static> Drop for Restore<V> {
         fn drop(&mut self) {
-            COMPUTE.with(|k| k.set(self.0));
+            self.0.with(|k| k.set(self.1));
         }
     }
-    let _restore = Restore(COMPUTE.with(|k| k.replace(c)));
+    let _restore = Restore(key, key.with(|k| k.replace(v)));
     f()
 }
 

@@ -2,7 +2,7 @@
 //! encoder pass for both TD latents, the critic ensemble as one batched module, the
 //! critics out of autograd in the actor step, and no host-device synchronisation.
 
-use iqrl_common::{fused, precision};
+use iqrl_common::fused;
 use tch::nn::Module;
 use tch::{Kind, Tensor};
 
@@ -15,18 +15,14 @@ impl Agent {
     /// One update on `batch`.
     pub fn update_on(&mut self, batch: &Batch) -> UpdateStats {
         let actor_step = self.next_update_steps_actor();
-        fused::scope(self.kernels, || {
-            precision::scope(self.compute, || self.fast_update(batch, actor_step))
-        })
+        fused::compute_scope(self.compute, self.kernels, || self.fast_update(batch, actor_step))
     }
 
     /// `(L_rep, mean cosine)` of Eq. (5) on `batch` with the current weights, no step;
     /// `None` without representation learning.
     pub fn representation_loss(&self, batch: &Batch) -> Option<(Tensor, Tensor)> {
         let rep = self.online.rep.as_ref()?;
-        Some(fused::scope(self.kernels, || {
-            precision::scope(self.compute, || self.rep_loss_fast(rep, batch))
-        }))
+        Some(fused::compute_scope(self.compute, self.kernels, || self.rep_loss_fast(rep, batch)))
     }
 
     /// The update; `actor_step` says whether this is an actor update (the CUDA graphs

@@ -93,9 +93,8 @@ impl Agent {
     /// updates), on a batch from `source`. Only on CUDA; see the module docs.
     pub fn update_graphed(&mut self, source: BatchSource<'_>) -> Result<UpdateStats> {
         // The capture records the kernels of the current compute kind.
-        let kernels = self.kernels;
-        iqrl_common::fused::scope(kernels, || {
-            iqrl_common::precision::scope(self.compute, || self.graphed_update(source))
+        iqrl_common::fused::compute_scope(self.compute, self.kernels, || {
+            self.graphed_update(source)
         })
     }
 

@@ -306,12 +306,10 @@ impl Agent {
     /// [`iqrl_common::nets::ActingPolicy::act`].
     pub fn act_tensor(&self, obs: &Tensor, noise_std: f64) -> Tensor {
         let net = &self.online;
-        fused::scope(self.kernels, || {
-            precision::scope(self.compute, || {
-                tch::no_grad(|| {
-                    let z = net.encoder.forward(&obs.to_device(self.device).to_kind(Kind::Float));
-                    net.actor.explore(&net.actor.forward(&z), noise_std)
-                })
+        fused::compute_scope(self.compute, self.kernels, || {
+            tch::no_grad(|| {
+                let z = net.encoder.forward(&obs.to_device(self.device).to_kind(Kind::Float));
+                net.actor.explore(&net.actor.forward(&z), noise_std)
             })
         })
     }

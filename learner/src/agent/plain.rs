@@ -2,7 +2,7 @@
 //! fast one against: one encoder pass per time step, one pass per critic, the cosine
 //! similarity written out, the critics left in autograd for the actor step.
 
-use iqrl_common::{fused, precision};
+use iqrl_common::fused;
 use tch::nn::Module;
 use tch::{Kind, Tensor};
 
@@ -13,7 +13,7 @@ use crate::replay::Batch;
 impl Agent {
     /// One update on `batch`, written plainly; same result as [`Agent::update_on`].
     pub fn update_plain_on(&mut self, batch: &Batch) -> UpdateStats {
-        fused::scope(self.kernels, || precision::scope(self.compute, || self.plain_update(batch)))
+        fused::compute_scope(self.compute, self.kernels, || self.plain_update(batch))
     }
 
     fn plain_update(&mut self, batch: &Batch) -> UpdateStats {

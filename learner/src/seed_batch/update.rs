@@ -5,8 +5,8 @@ use tch::{nn, Device, Kind, Tensor};
 
 use iqrl_common::config::{ActorQ, Config, CriticTargetUpdate, LossSign, TargetEncoder};
 use iqrl_common::fsq::Fsq;
+use iqrl_common::fused;
 use iqrl_common::TaskSpec;
-use iqrl_common::{fused, precision};
 
 use super::nets::{clip_grad_norm_per_seed, Actor, Critic, Encoder, Mlp, Vars};
 use super::SeedBatch;
@@ -168,9 +168,8 @@ impl SeedBatch {
     pub fn update_with_draws(&mut self, batches: &[Batch], draws: &SeedDraws) -> Vec<UpdateStats> {
         let batch = stack(batches);
         let actor_step = (self.updates + 1).is_multiple_of(self.cfg.td3.actor_update_freq as u64);
-        let (kernels, compute) = (self.kernels, self.compute);
-        fused::scope(kernels, || {
-            precision::scope(compute, || self.update_stacked(&batch, draws, actor_step))
+        fused::compute_scope(self.compute, self.kernels, || {
+            self.update_stacked(&batch, draws, actor_step)
         })
     }
 
